@@ -10,6 +10,7 @@ import torch
 from mtd.config import load_config
 from mtd.model import Agent, Policy, random_batch
 from mtd.model.batch import BATCH_KEYS
+from mtd.model.precision import cpu_has_bf16
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
@@ -219,10 +220,18 @@ def test_checkpoint_errors_name_the_path(tmp_path):
     assert np.isfinite(bigger.train_step(random_batch(2, 4, K, A, IMG))["model_loss"])
 
 
-def test_policy_matches_agent_policy_given_the_same_weights():
-    agent = _agent(seed=3)
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_policy_matches_agent_policy_given_the_same_weights(precision):
+    # bf16: the Policy stores its matrix weights in bf16, the agent casts under autocast
+    if precision == "bf16" and not cpu_has_bf16():
+        pytest.skip("no bf16 matrix instructions on this CPU")
+    agent = _agent(f"run.precision={precision}", seed=3)
     agent.train_step(_batch())
-    pol = Policy(_cfg(), K, A, IMG, seed=3)
+    pol = Policy(_cfg(f"run.precision={precision}"), K, A, IMG, seed=3)
+    assert pol.precision.name == agent.precision.name == precision
+    weight_dtype = pol.rssm.gru.linear.weight.dtype
+    assert weight_dtype == (torch.bfloat16 if precision == "bf16" else torch.float32)
+    assert pol.rssm.gru.norm.weight.dtype == torch.float32
     assert pol.version == -1
     weights = agent.get_weights()
     pol.set_weights(weights)

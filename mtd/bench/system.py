@@ -108,7 +108,7 @@ def acting_speed(preset: str, envs: int, steps: int) -> tuple[float, float]:
     rates = []
     for use_policy in (True, False):
         col = Collector([make_env(cfg.env, seed=100 + i) for i in range(envs)], seed=0)
-        for _ in range(3):
+        for _ in range(10):  # warm-up: oneDNN generates its bf16 kernels on first use
             col.step(policy if use_policy else None)
         t0, start = time.perf_counter(), col.steps
         while col.steps - start < steps:
@@ -141,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--actors", type=int, default=os.cpu_count() or 1)
     p.add_argument("--envs", type=int, default=8, help="envs per actor")
     p.add_argument("--seconds", type=float, default=20.0)
-    p.add_argument("--act-steps", type=int, default=400)
+    p.add_argument("--act-steps", type=int, default=800)
+    p.add_argument("--act-envs", default="8,16", help="comma list: envs per acting actor")
     p.add_argument("--run-config", default="test")
     p.add_argument("--run-steps", type=int, default=4000)
     p.add_argument("--skip", default="", help="comma list of parts to skip: fleet,act,run")
@@ -156,10 +157,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{100 * fleet / plain:.0f} % (target >= 80 %)")
     if "act" not in skip:
         for preset in ("laptop", "paper"):
-            with_policy, env_only = acting_speed(preset, args.envs, args.act_steps)
-            print(f"acting ({preset} size, {args.envs} envs, 1 thread): {with_policy:.0f} "
-                  f"steps/s with the policy, {env_only:.0f} steps/s env only"
-                  + (" (target >= 400)" if preset == "paper" else ""))
+            for envs in map(int, args.act_envs.split(",")):
+                with_policy, env_only = acting_speed(preset, envs, args.act_steps)
+                print(f"acting ({preset} size, {envs} envs, 1 thread): {with_policy:.0f} "
+                      f"steps/s with the policy, {env_only:.0f} steps/s env only"
+                      + (" (target >= 400)" if preset == "paper" else ""), flush=True)
     if "run" not in skip:
         s = short_run(args.run_config, args.run_steps, [])
         print(f"run ({args.run_config}, {s['env_steps']} env steps): {s['updates']} updates, "

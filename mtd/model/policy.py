@@ -98,7 +98,8 @@ class Policy:
     ``Policy(cfg, num_tasks, num_actions, image_shape, seed)``; ``set_weights`` takes
     :meth:`mtd.model.Agent.get_weights`; ``policy(obs, state, greedy)`` acts exactly as
     ``Agent.policy`` does with the same weights (and, sampling, the same seed and call
-    sequence). ``version`` is the learner update count of the loaded weights (-1: none).
+    sequence), bit for bit, also under bf16, where the Policy keeps its matrix weights in bf16
+    (:func:`store_products_in`). ``version`` is the learner update count of the loaded weights (-1: none).
     """
 
     def __init__(self, cfg: Config, num_tasks: int, num_actions: int,
@@ -117,9 +118,13 @@ class Policy:
             self.rssm.reset_split()
         self.generator = torch.Generator("cpu").manual_seed(seed + ACT_SEED_OFFSET)
         self.precision = resolve_precision(cfg.run.precision, self.device, cfg.model)
+        if self.precision.dtype is not None:
+            store_products_in(self.precision, self.encoder, self.rssm, self.actor)
         self.version = -1
 
     def state_keys(self) -> dict[str, torch.Tensor]:
+        """The actor-side parameters by name (16-bit for the products under a 16-bit
+        precision, see :func:`store_products_in`)."""
         return actor_side_state(self.encoder, self.rssm, self.actor)
 
     def set_weights(self, weights: Mapping[str, np.ndarray]) -> None:
@@ -132,6 +137,27 @@ class Policy:
                  greedy: bool = False) -> tuple[np.ndarray, dict]:
         return policy_step(self.encoder, self.rssm, self.actor, obs, state, greedy,
                            self.generator, self.device, self.precision)
+
+
+def store_products_in(precision: Precision, *modules: nn.Module) -> None:
+    """Keeps the weights and biases of the linear and convolution layers of ``modules`` in
+    the autocast dtype of ``precision`` (convolution weights in its memory format), in place.
+
+    Autocast casts float32 weights to 16 bits at every call; with weights that only change on
+    ``set_weights`` that cast is wasted work (over half of a paper-size acting step on this
+    CPU, docs/benchmarks.md). Storing them in the autocast dtype makes autocast's cast a no-op
+    and gives bit-identical results, since :func:`load_actor_side`'s ``copy_`` rounds exactly
+    as autocast's cast does. LayerNorms, the action embedding and everything autocast runs in
+    float32 keep float32 parameters. Channels-last convolution weights spare oneDNN a weight
+    reorder per call, as in the world model (:meth:`WorldModel.set_channels_last`).
+    """
+    for mod in modules:
+        for layer in mod.modules():
+            if isinstance(layer, (nn.Linear, nn.Conv2d)):
+                layer.to(precision.dtype)
+            if type(layer) is nn.Conv2d:  # PatchConv2d reshapes its weight: keep it dense
+                layer.weight.data = layer.weight.data.contiguous(
+                    memory_format=precision.memory_format)
 
 
 def load_actor_side(target: dict[str, torch.Tensor], weights: Mapping[str, np.ndarray]) -> None:
@@ -149,4 +175,4 @@ def load_actor_side(target: dict[str, torch.Tensor], weights: Mapping[str, np.nd
                              f"{tuple(dst.shape)} (different model config?)")
     with torch.no_grad():
         for key, dst in target.items():
-            dst.copy_(torch.from_numpy(np.array(weights[key], dtype=np.float32)))
+            dst.copy_(torch.from_numpy(np.array(weights[key], dtype=np.float32)))  # to dst.dtype

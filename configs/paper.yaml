@@ -45,3 +45,5 @@ replay:
 run:
   train_every: 5
   precision: auto      # 16-bit mixed: bf16 on CPUs with AMX / AVX-512-BF16, bf16/fp16 on CUDA
+  envs_per_actor: 8    # one policy call per 8 envs: ~450 env steps/s per actor core at this
+                       # size (4 envs: ~300; docs/benchmarks.md, system)

@@ -73,6 +73,10 @@ def test_cluster_run(cluster, tmp_path):
     assert all(line["policy_version"] >= 100 for line in evals)
     assert summary["eval"]["episodes"] == len(evals)
     assert summary["policy_lag_mean"] is not None and summary["policy_lag_mean"] >= 0
+    # weights are long-polled: about one call per actor per broadcast, not one per env step
+    broadcasts = summary["updates"] // cfg.run.broadcast_every + 2  # + the first and the last
+    assert cfg.run.num_env_actors <= summary["weights_long_polls"]
+    assert summary["weights_long_polls"] <= cfg.run.num_env_actors * (broadcasts + 1)
 
 
 def _run_in_thread(cfg, steps, run_dir, strategy="ac"):

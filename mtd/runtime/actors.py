@@ -38,7 +38,7 @@ class EnvActor:
 
     Random actions until the learner publishes its first weights (prefill); afterwards the
     newest published weights, picked up between steps without blocking (the actor keeps one
-    ``latest`` query in flight and looks at it with a zero timeout). Finished episodes go to
+    ``latest`` long poll in flight and looks at it with a zero timeout). Finished episodes go to
     the shards round-robin (at most ``max_pending`` sends in flight: a slow shard slows the
     actor down instead of growing a queue), their stats lines to the coordinator.
     """
@@ -163,7 +163,7 @@ class EvalActor:
             status = ray.get(self.coordinator.status.remote())
             if status["stopped"] or status["done"]:
                 return self.rounds
-            answer = ray.get(self.coordinator.latest.remote(0))
+            answer = ray.get(self.coordinator.latest.remote(0, timeout=0))
             if answer is None or answer[0] < next_at:
                 time.sleep(1.0)
                 continue

@@ -7,8 +7,11 @@ One small async actor that every other actor talks to:
 * the learner ``await acquire_updates(n)`` before each update, ``set_ready()`` once replay can
   be sampled, ``publish(version, [weights_ref])`` after ``ray.put`` of new weights, and
   ``restore(updates)`` after a restart from a checkpoint;
-* env actors poll ``latest(version)``: it answers at once with the newest weights reference or
-  None, so picking up weights never stalls stepping;
+* env actors keep one ``latest(version)`` call in flight, a long poll: it answers when
+  weights newer than ``version`` are published (or the run stops), so the coordinator sees
+  one call per actor per broadcast rather than one per env step, and the actor looks at the
+  call with a zero timeout between steps, so picking up weights never stalls stepping;
+  ``latest(version, timeout=0)`` answers at once;
 * the driver polls ``status()`` and ``drain_episodes()`` and calls ``stop()``.
 
 Waiting is bounded: a blocked call wakes up at least every second to re-check the stop flag.
@@ -38,6 +41,8 @@ class Coordinator:
         self._learner_wait = 0.0
         self._learner_info: dict = {}
         self._started = time.time()
+        self._published = asyncio.Event()  # set and replaced on every publish and on stop
+        self._long_polls = 0  # latest() calls without a timeout (the env actors')
 
     async def _wait_for(self, predicate) -> None:
         async with self._cond:
@@ -86,15 +91,29 @@ class Coordinator:
         self.limiter.updates = int(updates)
         await self._notify()
 
-    def publish(self, version: int, weights: list) -> None:
+    def _wake_pollers(self) -> None:
+        self._published.set()
+        self._published = asyncio.Event()
+
+    async def publish(self, version: int, weights: list) -> None:
         if version >= self._version:
             self._version, self._weights = int(version), weights
+            self._wake_pollers()
 
-    def latest(self, have_version: int):
-        """``(version, [ref])`` when newer weights than ``have_version`` exist, else None."""
-        if self._weights is not None and self._version > have_version:
-            return self._version, self._weights
-        return None
+    async def latest(self, have_version: int, timeout: float | None = None):
+        """``(version, [ref])`` once weights newer than ``have_version`` exist; None when the
+        run stops first or ``timeout`` seconds (None: no limit) pass without them."""
+        self._long_polls += timeout is None
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not (self._weights is not None and self._version > have_version):
+            left = 1.0 if deadline is None else min(1.0, deadline - time.monotonic())
+            if self._stopped or left <= 0:
+                return None
+            try:  # wakes on publish or stop, and every second to re-check
+                await asyncio.wait_for(self._published.wait(), timeout=left)
+            except asyncio.TimeoutError:
+                pass
+        return self._version, self._weights
 
     def report_episodes(self, lines: list[dict]) -> None:
         for line in lines:
@@ -111,6 +130,7 @@ class Coordinator:
 
     async def stop(self) -> None:
         self._stopped = True
+        self._wake_pollers()
         await self._notify()
 
     def status(self) -> dict:
@@ -122,4 +142,5 @@ class Coordinator:
             "version": self._version, "episodes": self._episodes_total,
             "stopped": self._stopped, "learner_wait_s": self._learner_wait,
             "learner": self._learner_info, "uptime_s": time.time() - self._started,
+            "weights_long_polls": self._long_polls,
         }

@@ -255,6 +255,7 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
         replay_episodes_per_shard=[s["num_episodes"] for s in shard_stats],
         replay_per_variation=_sum_dicts(s["per_variation"] for s in shard_stats),
         policy_lag_mean=lag[0] / lag[1] if lag[1] else None,
+        weights_long_polls=status["weights_long_polls"],
         stopped_by_signal=stopped_by_signal)
     return summary
 

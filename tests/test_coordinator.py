@@ -1,0 +1,49 @@
+"""The coordinator's weights long poll, driven directly on an event loop (no Ray)."""
+
+import asyncio
+
+from mtd.runtime.coordinator import Coordinator
+
+
+def coordinator():
+    return Coordinator(train_every=5, prefill=10, budget=100, tolerance=0.05)
+
+
+def test_latest_waits_for_newer_weights_and_answers_each_poller_once():
+    async def scenario():
+        c = coordinator()
+        assert await c.latest(0, timeout=0) is None  # nothing published: answers at once
+        pollers = [asyncio.create_task(c.latest(0)) for _ in range(3)]
+        await asyncio.sleep(0.05)
+        assert not any(p.done() for p in pollers)  # a long poll: no answer yet
+        await c.publish(10, ["w10"])
+        answers = await asyncio.wait_for(asyncio.gather(*pollers), timeout=5)
+        assert answers == [(10, ["w10"])] * 3
+        # an actor that already holds version 10 waits for the next one
+        waiting = asyncio.create_task(c.latest(10))
+        await asyncio.sleep(0.05)
+        assert not waiting.done()
+        await c.publish(5, ["stale"])  # an older version is ignored and wakes nobody for good
+        await asyncio.sleep(0.05)
+        assert not waiting.done()
+        await c.publish(20, ["w20"])
+        assert await asyncio.wait_for(waiting, timeout=5) == (20, ["w20"])
+        assert await c.latest(0, timeout=0) == (20, ["w20"])
+        assert c.status()["weights_long_polls"] == 4  # the calls without a timeout
+        return True
+
+    assert asyncio.run(scenario())
+
+
+def test_latest_returns_none_on_stop_and_after_its_timeout():
+    async def scenario():
+        c = coordinator()
+        timed = await asyncio.wait_for(c.latest(0, timeout=0.1), timeout=5)
+        assert timed is None
+        waiting = asyncio.create_task(c.latest(0))
+        await asyncio.sleep(0.05)
+        await c.stop()
+        assert await asyncio.wait_for(waiting, timeout=5) is None
+        return True
+
+    assert asyncio.run(scenario())

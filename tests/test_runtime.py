@@ -133,6 +133,8 @@ def test_faults_env_actor_shard_and_learner(cluster, tmp_path):
     assert not thread.is_alive() and "error" not in out, out.get("error")
     summary, _ = check_run_dir(run_dir)
     assert summary["finished"] and summary["learner_restored"] is True
+    assert not (run_dir / runlog.EVAL_STATS).exists()  # no greedy evaluation, no eval file
+    assert "eval" not in summary
     assert summary["updates"] == expected_updates(cfg, summary["env_steps"])
     assert summary["env_steps"] >= steps
 

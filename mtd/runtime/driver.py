@@ -17,6 +17,7 @@ Ray is connected. It
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import sys
 import threading
@@ -182,8 +183,10 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
     last = (time.perf_counter(), status["env_steps"])
     fps = 0.0
     try:
-        with runlog.StatsWriter(run_dir / runlog.STATS) as stats, \
-                runlog.StatsWriter(run_dir / runlog.EVAL_STATS) as evals, _StopFlag() as flag:
+        eval_file = (runlog.StatsWriter(run_dir / runlog.EVAL_STATS) if cfg.run.eval_every > 0
+                     else contextlib.nullcontext())  # no eval.jsonl without greedy evaluation
+        with runlog.StatsWriter(run_dir / runlog.STATS) as stats, eval_file as evals, \
+                _StopFlag() as flag:
 
             def record(lines: list[dict]) -> list[dict]:
                 train = []

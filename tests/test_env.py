@@ -7,7 +7,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import mtd  # noqa: F401  (registers mtd/MultiTaskCrafter-v0)
-from mtd.envs import MultiTaskCrafter
+from mtd.envs import MultiTaskCrafter, worldgen
 from mtd.envs.crafter_env import make_deterministic
 from mtd.tasks import NUM_TASKS, TASKS
 
@@ -247,3 +247,50 @@ def test_task_assignment_rule():
     now, _ = ta.update(np.ones(4, bool), rng)
     assert ta.all_done and now.tolist() == [False, True, False, True]
     assert ta.assigned in (1, 3)  # nothing left to assign: unchanged
+
+
+def _world(env):
+    w = env._world
+    objects = [(type(o).__name__, tuple(int(v) for v in o.pos)) for o in w.objects]
+    _, keys, pos, *_ = w.random.get_state()
+    return w._mat_map.copy(), objects, keys.copy(), pos
+
+
+@pytest.mark.skipif(not worldgen.AVAILABLE, reason="needs numba")
+def test_compiled_world_generation_makes_crafters_worlds():
+    """Cell for cell, object for object (in order) and the random state after generation, on
+    64 worlds of two areas; then the same game for 100 steps."""
+    seen = set()
+    for area in ((64, 64), (48, 40)):
+        for seed in range(32):
+            ref = make_deterministic(crafter.Env(area=area, seed=seed))
+            fast = make_deterministic(crafter.Env(area=area, seed=seed))
+            assert worldgen.install(fast)
+            for _ in range(2 if seed < 4 else 1):  # later episodes draw new world seeds
+                assert np.array_equal(ref.reset(), fast.reset())
+                (mat_r, obj_r, key_r, pos_r), (mat_f, obj_f, key_f, pos_f) = (
+                    _world(ref), _world(fast))
+                assert np.array_equal(mat_r, mat_f), (area, seed)
+                assert obj_r == obj_f and len(obj_r) > 1, (area, seed)
+                assert np.array_equal(key_r, key_f) and pos_r == pos_f, (area, seed)
+                seen |= {ref._world._mat_names[i] for i in np.unique(mat_r)}
+                seen |= {kind for kind, _ in obj_r}
+            rng = np.random.default_rng(seed)
+            for _ in range(100 if seed < 4 else 0):
+                action = int(rng.integers(17))
+                out_r, out_f = ref.step(action), fast.step(action)
+                assert np.array_equal(out_r[0], out_f[0]) and out_r[1:3] == out_f[1:3]
+    # every material and creature the generator places occurs in these worlds
+    assert {"grass", "water", "stone", "tree", "sand", "path", "lava", "coal", "iron",
+            "diamond", "Cow", "Zombie", "Skeleton", "Player"} <= seen, seen
+
+
+def test_multitask_crafter_uses_the_compiled_generator_and_can_opt_out():
+    assert MultiTaskCrafter(seed=0).fast_worldgen is worldgen.AVAILABLE
+    slow = MultiTaskCrafter(seed=3, fast_worldgen=False)
+    assert slow.fast_worldgen is False
+    fast = MultiTaskCrafter(seed=3)
+    obs_s, _ = slow.reset()
+    obs_f, _ = fast.reset()
+    assert np.array_equal(obs_s["image"], obs_f["image"])
+    assert np.array_equal(slow._env._world._mat_map, fast._env._world._mat_map)

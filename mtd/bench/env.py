@@ -2,8 +2,10 @@
 
 Prints steps/s of ``MultiTaskCrafter.step`` and of plain ``crafter.Env.step`` on the same
 action stream in the same run (interleaved blocks, resets not timed), the wrapper's overhead,
-and the reset cost with numba world generation against a subprocess with numba disabled
-(``NUMBA_DISABLE_JIT=1``). Targets: overhead <= 5 %, numba reset >= 4x cheaper.
+and the reset cost: with the compiled world generation (:mod:`mtd.envs.worldgen`), with
+Crafter's own generator (its opensimplex noise compiled by numba) in the same process, and in
+a subprocess with numba disabled (``NUMBA_DISABLE_JIT=1``, where both fall back to Crafter's
+generator in pure Python). Targets: overhead <= 5 %, numba reset >= 4x cheaper.
 """
 
 from __future__ import annotations
@@ -60,9 +62,9 @@ def step_speed(steps: int, block: int, seed: int) -> dict:
             (plain.seconds / plain.steps) - 100.0}
 
 
-def reset_seconds(resets: int) -> float:
+def reset_seconds(resets: int, fast_worldgen: bool = True) -> float:
     """Median MultiTaskCrafter reset time in this process (after one warm-up reset)."""
-    env = MultiTaskCrafter(seed=0)
+    env = MultiTaskCrafter(seed=0, fast_worldgen=fast_worldgen)
     env.reset()
     times = []
     for _ in range(resets):
@@ -94,10 +96,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"step: plain crafter.Env {s['plain_steps_per_s']:.0f} steps/s, MultiTaskCrafter "
           f"{s['multitask_steps_per_s']:.0f} steps/s, wrapper overhead "
           f"{s['overhead_percent']:+.1f} % (target <= 5 %)")
-    with_numba = reset_seconds_subprocess(args.resets, disable_numba=False)
+    fast = reset_seconds(args.resets)
+    crafters = reset_seconds(args.resets, fast_worldgen=False)
+    print(f"reset: compiled world generation {1000 * fast:.1f} ms, Crafter's generator "
+          f"{1000 * crafters:.1f} ms, {crafters / fast:.1f}x cheaper (same worlds)")
     without = reset_seconds_subprocess(max(3, args.resets // 3), disable_numba=True)
-    print(f"reset: with numba {1000 * with_numba:.0f} ms, without numba {1000 * without:.0f} ms, "
-          f"{without / with_numba:.1f}x cheaper with numba (target >= 4x)")
+    print(f"reset: without numba {1000 * without:.0f} ms, {without / fast:.0f}x the compiled "
+          f"reset (target >= 4x)")
     return 0
 
 

@@ -4,7 +4,8 @@ Prints, each in the same run as its baseline:
 
 1. **Prefill fleet speed**: aggregate env steps/s of ``--actors`` env actors (random policy,
    episodes streamed into persisted replay shards) on an embedded Ray, against the sum over the
-   same number of processes of plain ``crafter.Env`` speed measured right before (target >= 80 %).
+   same number of processes of plain ``crafter.Env`` speed measured right before and right
+   after it (the fleet against their mean; target >= 80 %).
 2. **Acting speed per env actor core**: env steps/s of one env actor's loop (its envs batched
    through one policy call per step, one torch thread) at the laptop and paper model sizes,
    with the env-only speed of the same loop beside it (target at paper size: >= 400 steps/s).
@@ -150,11 +151,15 @@ def main(argv: list[str] | None = None) -> int:
     skip = set(filter(None, args.skip.split(",")))
     print(f"machine: {machine()}")
     if "fleet" not in skip:
-        plain = plain_fleet(args.actors, args.seconds)
+        # the baseline right before and right after the fleet: on a shared machine the
+        # load drifts within a minute, so the fleet is compared with the mean of the two
+        before = plain_fleet(args.actors, args.seconds)
         fleet = prefill_fleet(args.actors, args.envs, args.seconds)
+        after = plain_fleet(args.actors, args.seconds)
+        plain = (before + after) / 2
         print(f"prefill: {args.actors} env actors x {args.envs} envs {fleet:.0f} steps/s; plain "
-              f"crafter.Env x {args.actors} processes {plain:.0f} steps/s; "
-              f"{100 * fleet / plain:.0f} % (target >= 80 %)")
+              f"crafter.Env x {args.actors} processes {before:.0f} before, {after:.0f} after; "
+              f"{100 * fleet / plain:.0f} % of their mean (target >= 80 %)", flush=True)
     if "act" not in skip:
         for preset in ("laptop", "paper"):
             for envs in map(int, args.act_envs.split(",")):

@@ -1,10 +1,10 @@
-"""Crafter's world generation, compiled: the same worlds as ``crafter.worldgen`` in ~1/20 of
-the time.
+"""Crafter's world generation, compiled: the same worlds as ``crafter.worldgen``, about 12x
+faster.
 
-``crafter.worldgen.generate_world`` visits the 64 x 64 cells in Python, ~30 us each (about
-120 ms per reset even with opensimplex's numba noise), which is most of an env actor's time
-under a random policy (episodes last ~180 steps of ~1.5 ms). :func:`generate_world` does the
-same in three parts:
+``crafter.worldgen.generate_world`` visits the 64 x 64 cells in Python, ~12 us each (about
+52 ms per reset on the development machine, even with opensimplex's numba noise; 4.3 ms here,
+``python -m mtd.bench env``), about a quarter of an env actor's time under a random policy
+(episodes last ~180 steps of ~1 ms). :func:`generate_world` does the same in three parts:
 
 1. the five noise fields every cell needs (start area, water, mountain), evaluated with
    opensimplex's own compiled ``_noise3`` and combined with NumPy in the order of operations

@@ -99,7 +99,8 @@ class Policy:
     :meth:`mtd.model.Agent.get_weights`; ``policy(obs, state, greedy)`` acts exactly as
     ``Agent.policy`` does with the same weights (and, sampling, the same seed and call
     sequence), bit for bit, also under bf16, where the Policy keeps its matrix weights in bf16
-    (:func:`store_products_in`). ``version`` is the learner update count of the loaded weights (-1: none).
+    (:func:`store_products_in`). ``version`` is the learner update count of the loaded
+    weights (-1: none).
     """
 
     def __init__(self, cfg: Config, num_tasks: int, num_actions: int,

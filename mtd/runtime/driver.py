@@ -105,8 +105,10 @@ def start_actors(cfg: Config, spec: dict, strategy: str, run_dir: Path, seed: in
         r.train_every, cfg.replay.prefill, budget, r.ratio_tolerance, inserts, updates)
     per_shard = max(1, cfg.replay.capacity // r.num_shards)
     shard_cls = ray.remote(num_cpus=0, scheduling_strategy="SPREAD", **RESTART)(ShardActor)
-    shards = [shard_cls.options(**name(f"shard-{i}")).remote(per_shard, str(run_dir / runlog.REPLAY_DIR / f"shard_{i}"),
-                               strategy, seed * 100 + i) for i in range(r.num_shards)]
+    shards = [shard_cls.options(**name(f"shard-{i}")).remote(
+                  per_shard, str(run_dir / runlog.REPLAY_DIR / f"shard_{i}"), strategy,
+                  seed * 100 + i)
+              for i in range(r.num_shards)]
     gpu = r.device != "cpu" and cluster_has_gpu()
     learner_opts = {"num_cpus": r.learner_cpus, "num_gpus": 1 if gpu else 0, **RESTART}
     if "learner" in ray.cluster_resources():  # a cluster that marks its learner node
@@ -114,7 +116,8 @@ def start_actors(cfg: Config, spec: dict, strategy: str, run_dir: Path, seed: in
     learner = ray.remote(**learner_opts)(Learner).options(**name("learner")).remote(
         cfg_dict, spec, str(run_dir), coordinator, shards, seed, "cuda" if gpu else "cpu")
     env_cls = ray.remote(num_cpus=1, scheduling_strategy="SPREAD", **RESTART)(EnvActor)
-    env_actors = [env_cls.options(**name(f"env-{i}")).remote(i, cfg_dict, spec, coordinator, shards, seed)
+    env_actors = [env_cls.options(**name(f"env-{i}")).remote(
+                      i, cfg_dict, spec, coordinator, shards, seed)
                   for i in range(r.num_env_actors)]
     evaluator = None
     if r.eval_every > 0:

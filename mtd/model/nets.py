@@ -34,6 +34,17 @@ def activation(name: str) -> nn.Module:
     return {"elu": nn.ELU, "relu": nn.ReLU, "silu": nn.SiLU}[name]()
 
 
+def set_conv_memory_format(fmt: torch.memory_format, *modules: nn.Module) -> None:
+    """Stores the weights of the (transposed) convolutions in ``modules`` in ``fmt``, in place:
+    channels_last weights spare oneDNN a weight reorder on every call over channels_last
+    activations. :class:`PatchConv2d` is left dense: it reshapes its weight into a matrix,
+    which a channels_last weight would turn into a copy per call."""
+    for mod in modules:
+        for m in mod.modules():
+            if type(m) in (nn.Conv2d, nn.ConvTranspose2d):
+                m.weight.data = m.weight.data.contiguous(memory_format=fmt)
+
+
 def init_weights(module: nn.Module) -> None:
     """Glorot-uniform weights and zero biases for every linear and (transposed) conv layer."""
     for m in module.modules():

@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 from mtd.config import Config
-from mtd.model.nets import MLP, Encoder, init_weights
+from mtd.model.nets import MLP, Encoder, init_weights, set_conv_memory_format
 from mtd.model.precision import Precision, resolve_precision
 from mtd.model.rssm import RSSM, sample_index, uniform
 from mtd.model.worldmodel import preprocess_images
@@ -149,16 +149,14 @@ def store_products_in(precision: Precision, *modules: nn.Module) -> None:
     CPU, docs/benchmarks.md). Storing them in the autocast dtype makes autocast's cast a no-op
     and gives bit-identical results, since :func:`load_actor_side`'s ``copy_`` rounds exactly
     as autocast's cast does. LayerNorms, the action embedding and everything autocast runs in
-    float32 keep float32 parameters. Channels-last convolution weights spare oneDNN a weight
-    reorder per call, as in the world model (:meth:`WorldModel.set_channels_last`).
+    float32 keep float32 parameters. Convolution weights take the precision's memory format,
+    as in the world model (:func:`mtd.model.nets.set_conv_memory_format`).
     """
     for mod in modules:
         for layer in mod.modules():
             if isinstance(layer, (nn.Linear, nn.Conv2d)):
                 layer.to(precision.dtype)
-            if type(layer) is nn.Conv2d:  # PatchConv2d reshapes its weight: keep it dense
-                layer.weight.data = layer.weight.data.contiguous(
-                    memory_format=precision.memory_format)
+    set_conv_memory_format(precision.memory_format, *modules)
 
 
 def load_actor_side(target: dict[str, torch.Tensor], weights: Mapping[str, np.ndarray]) -> None:

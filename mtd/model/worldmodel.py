@@ -24,7 +24,7 @@ from torch import nn
 
 from mtd.config import Config
 from mtd.model import losses as L
-from mtd.model.nets import MLP, Decoder, Encoder
+from mtd.model.nets import MLP, Decoder, Encoder, set_conv_memory_format
 from mtd.model.rssm import RSSM
 
 __all__ = ["WorldModel", "preprocess_images"]
@@ -68,10 +68,7 @@ class WorldModel(nn.Module):
         self.channels_last = on
         self.decoder.channels_last = on
         fmt = torch.channels_last if on else torch.contiguous_format
-        for mod in (self.encoder, self.decoder):
-            for m in mod.modules():
-                if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
-                    m.weight.data = m.weight.data.contiguous(memory_format=fmt)
+        set_conv_memory_format(fmt, self.encoder, self.decoder)
 
     def embed(self, image: torch.Tensor) -> torch.Tensor:
         """Images (..., H, W, 3), uint8 or already preprocessed float -> embeddings (..., E),

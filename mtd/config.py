@@ -306,8 +306,9 @@ _CHOICES = {
     "run.device": ("auto", "cpu", "cuda"),
 }
 _POSITIVE = (
-    "env.length", "env.tiny_tasks", "env.tiny_grid", "model.deter", "model.hidden", "model.stoch", "model.classes",
-    "model.cnn_depth", "model.mlp_units", "behavior.horizon", "behavior.slow_target_every",
+    "env.length", "env.tiny_tasks", "env.tiny_grid", "model.deter", "model.hidden",
+    "model.stoch", "model.classes", "model.cnn_depth", "model.mlp_units", "behavior.horizon",
+    "behavior.slow_target_every",
     "replay.capacity", "replay.batch", "replay.length", "run.train_every",
     "run.num_env_actors", "run.envs_per_actor", "run.num_shards", "run.learner_cpus",
     "run.broadcast_every", "run.checkpoint_every", "run.log_every",

@@ -2,9 +2,9 @@
 
 The Ray-free loop (:func:`mtd.loop.train`) with ``configs/tiny.yaml`` (``configs/test.yaml``'s
 model on :class:`mtd.envs.TinyMultiTask`: 4 "touch object j" tasks in a 3 x 3 room, 10-step
-episodes), fixed seed. The trained policy's assigned-task success (mean over tasks of the Assigned rates of
-:mod:`mtd.metrics`) must be at least twice a random policy's and at least 30 points above it,
-both measured here on the same evaluation episodes.
+episodes), fixed seed. The trained policy's assigned-task success (mean over tasks of the
+Assigned rates of :mod:`mtd.metrics`) must be at least twice a random policy's and at least
+30 points above it, both measured here on the same evaluation episodes.
 """
 
 import numpy as np

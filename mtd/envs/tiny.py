@@ -73,7 +73,8 @@ class TinyMultiTask(gym.Env):
         self._pos = np.array([self._grid // 2, self._grid // 2])
         self._tasks.reset(self.np_random)
         self._steps, self._done = 0, False
-        info = {"assigned": self._tasks.assigned, "task_rewards": np.zeros(self.num_tasks, np.float32),
+        info = {"assigned": self._tasks.assigned,
+                "task_rewards": np.zeros(self.num_tasks, np.float32),
                 "task_completed": np.zeros(self.num_tasks, bool), "discount": 1.0,
                 "achievements": dict.fromkeys(self.task_names, 0)}
         return self._obs(), info
@@ -91,7 +92,8 @@ class TinyMultiTask(gym.Env):
         self._done = terminated or truncated
         info = {"assigned": acted_under, "task_rewards": rewards, "task_completed": completed_now,
                 "discount": 1.0,
-                "achievements": dict(zip(self.task_names, self._tasks.completed.astype(int).tolist()))}
+                "achievements": dict(zip(self.task_names,
+                                         self._tasks.completed.astype(int).tolist()))}
         return self._obs(), float(rewards[acted_under]), terminated, truncated, info
 
     def render(self):

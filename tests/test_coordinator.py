@@ -47,3 +47,18 @@ def test_latest_returns_none_on_stop_and_after_its_timeout():
         return True
 
     assert asyncio.run(scenario())
+
+
+def test_a_restored_learner_replaces_the_dead_learners_weights():
+    async def scenario():
+        c = coordinator()
+        await c.publish(60, ["from the killed learner"])
+        await c.restore(40)  # the restart resumes from an older checkpoint
+        assert await c.latest(0, timeout=0) is None  # the dead learner's weights are gone
+        waiting = asyncio.create_task(c.latest(0))
+        await c.publish(40, ["restored"])  # accepted although below the last version, 60
+        assert await asyncio.wait_for(waiting, timeout=5) == (40, ["restored"])
+        assert c.status()["updates"] == 40
+        return True
+
+    assert asyncio.run(scenario())

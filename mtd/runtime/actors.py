@@ -61,6 +61,7 @@ class EnvActor:
         self.policy = None
         self.version = 0
         self._latest = None
+        self._retry_at = 0.0  # no weights query before this time (after lost weights)
         self._pending = collections.deque()
         self._next_shard = index % len(shards)
         self.episodes = 0
@@ -73,7 +74,8 @@ class EnvActor:
 
     def _poll_weights(self) -> None:
         if self._latest is None:
-            self._latest = self.coordinator.latest.remote(self.version)
+            if time.monotonic() >= self._retry_at:
+                self._latest = self.coordinator.latest.remote(self.version)
             return
         ready, _ = ray.wait([self._latest], timeout=0)
         if not ready:
@@ -82,12 +84,16 @@ class EnvActor:
         if answer is None:
             return
         version, (ref,) = answer
+        weights = _fetch_weights(ref)
+        if weights is None:  # the learner that put them died: keep acting, ask again soon
+            self._retry_at = time.monotonic() + 1.0
+            return
         if self.policy is None:
             from mtd.model import Policy
 
             self.policy = Policy(self.cfg, self.spec["num_tasks"], self.spec["num_actions"],
                                  self.spec["image_shape"])
-        self.policy.set_weights(ray.get(ref))
+        self.policy.set_weights(weights)
         self.version = self.collector.policy_version = int(version)
 
     def _send(self, finished: list) -> None:
@@ -168,9 +174,23 @@ class EvalActor:
                 time.sleep(1.0)
                 continue
             version, (ref,) = answer
-            self.policy.set_weights(ray.get(ref))
+            weights = _fetch_weights(ref)
+            if weights is None:  # lost with a killed learner; its restart publishes anew
+                time.sleep(1.0)
+                continue
+            self.policy.set_weights(weights)
             self.coordinator.report_episodes.remote(self._play(version))
             next_at = (version // every + 1) * every
+
+
+def _fetch_weights(ref):
+    """The published weights behind ``ref``, or None when they were lost: a ``ray.put``
+    object dies with its owner, the learner, and a learner killed between publishing and this
+    fetch leaves a dead reference in the coordinator until its restart publishes again."""
+    try:
+        return ray.get(ref)
+    except ray.exceptions.ObjectLostError:  # OwnerDiedError among them
+        return None
 
 
 class ShardActor:

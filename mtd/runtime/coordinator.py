@@ -87,8 +87,12 @@ class Coordinator:
         await self._notify()
 
     async def restore(self, updates: int) -> None:
-        """A restarted learner resumes from its checkpoint's update count."""
+        """A restarted learner resumes from its checkpoint's update count. The weights its
+        predecessor published died with it (their owner), so they are dropped, and the new
+        learner's first publish is accepted even below the last published version."""
         self.limiter.updates = int(updates)
+        self._weights = None
+        self._version = min(self._version, int(updates))
         await self._notify()
 
     def _wake_pollers(self) -> None:

@@ -4,9 +4,11 @@ Times :meth:`mtd.model.Agent.train_step` (world model + imagination + actor + cr
 synthetic batch of the config's size (``replay.batch`` x ``replay.length``, K 22 tasks, 17
 actions, 64x64 images) for plain float32 eager and for the fast path (``run.precision`` of
 the config, ``auto`` by default) in the same process, interleaving the two so that both see
-the same load, and the agreement of the world-model loss terms between the two on the same
-weights, batch and noise. ``--profile`` adds a
-torch.profiler table of the fast path's update.
+the same load; before that, the agreement of the two on the same weights: the world-model
+loss terms on the same batch and noise, and the gradients of the encoder's and decoder's
+parameters on the same inputs and output gradients (LayerNorm parameters apart: their
+gradients are what PyTorch's bf16 LayerNorm gets wrong, see :mod:`mtd.model.fused`).
+``--profile`` adds a torch.profiler table of the fast path's update.
 """
 
 from __future__ import annotations
@@ -50,6 +52,48 @@ def _time(agents: dict, batch, repeats: dict, warmup: int) -> dict[str, list[flo
             if r < repeats[name]:
                 times[name].append(_step_time(agent, batch))
     return times
+
+
+def _module_grads(agent, batch) -> dict[str, torch.Tensor]:
+    """Parameter gradients of the world model's encoder and decoder, each on its own: the
+    batch's images through the encoder, fixed random features through the decoder, with fixed
+    random output gradients (no sampling in between, so fp32 and the fast path see the same
+    function and differ only by rounding)."""
+    from mtd.model.worldmodel import preprocess_images
+
+    wm, dev = agent.wm, agent.device
+    gen = torch.Generator().manual_seed(1)
+    images = torch.as_tensor(batch["image"]).reshape(-1, *batch["image"].shape[2:]).to(dev)
+    x = preprocess_images(images, agent.precision.channels_last)
+    feat = torch.randn(x.shape[0], wm.decoder.linear.in_features, generator=gen).to(dev)
+    wm.zero_grad(set_to_none=True)
+    for module, inp in ((wm.encoder, x), (wm.decoder, feat)):
+        with agent.precision.autocast():
+            out = module(inp)
+        out.float().backward(torch.randn(out.shape, generator=gen).to(dev))
+    grads = {}
+    for prefix, module in (("encoder", wm.encoder), ("decoder", wm.decoder)):
+        for name, p in module.named_parameters():
+            grads[f"{prefix}.{name}"] = p.grad.detach().float().cpu()
+    wm.zero_grad(set_to_none=True)
+    return grads
+
+
+def _grad_agreement(base, fast, batch) -> list[str]:
+    ref, got = _module_grads(base, batch), _module_grads(fast, batch)
+    norms = {f"{prefix}.{name}.{p}" for prefix, mod in (("encoder", fast.wm.encoder),
+                                                         ("decoder", fast.wm.decoder))
+             for name, m in mod.named_modules() if isinstance(m, torch.nn.LayerNorm)
+             for p in ("weight", "bias")}
+    rel = {k: float((got[k] - ref[k]).norm() / ref[k].norm().clamp_min(1e-30)) for k in ref}
+    lines = ["gradient agreement, encoder and decoder on their own (fp32 vs fast, same inputs "
+             "and output gradients), relative L2 error per parameter:"]
+    for title, keys in (("LayerNorm weights and biases", sorted(norms)),
+                        ("convolution and linear layers", sorted(set(rel) - norms))):
+        worst = max(keys, key=rel.get)
+        lines.append(f"  {title:30s} median {statistics.median(rel[k] for k in keys):.2e}  "
+                     f"worst {rel[worst]:.2e} ({worst})")
+    return lines
 
 
 def _profile(agent, batch, rows: int) -> str:
@@ -120,6 +164,7 @@ def main(argv: list[str] | None = None) -> int:
             rel = abs(got[k] - ref[k]) / max(abs(ref[k]), 1e-8)
             print(f"  {k:12s} fp32 {ref[k]:12.5f}  fast {got[k]:12.5f}  "
                   f"abs {abs(got[k] - ref[k]):.2e}  rel {rel:.2e}")
+        print("\n".join(_grad_agreement(base, fast, batch)))
     agents, repeats = {}, {}
     if not args.skip_fp32:
         agents["fp32 eager"], repeats["fp32 eager"] = base, args.fp32_repeats or args.repeats

@@ -220,11 +220,21 @@ def test_checkpoint_errors_name_the_path(tmp_path):
     assert np.isfinite(bigger.train_step(random_batch(2, 4, K, A, IMG))["model_loss"])
 
 
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_policy_matches_agent_policy_given_the_same_weights(precision):
-    # bf16: the Policy stores its matrix weights in bf16, the agent casts under autocast
+@pytest.mark.parametrize("precision,fused_norm", [("fp32", False), ("bf16", False),
+                                                  ("bf16", True)])
+def test_policy_matches_agent_policy_given_the_same_weights(precision, fused_norm, monkeypatch):
+    # bf16: the Policy stores its matrix weights in bf16, the agent casts under autocast;
+    # fused_norm: every LayerNorm + ELU takes mtd.model.fused's kernel (the test model's
+    # tensors are below its size threshold otherwise)
     if precision == "bf16" and not cpu_has_bf16():
         pytest.skip("no bf16 matrix instructions on this CPU")
+    fused_calls = []
+    if fused_norm:
+        from mtd.model import fused
+
+        monkeypatch.setattr(fused, "MIN_ELEMENTS", 0)
+        real = fused.ln_elu
+        monkeypatch.setattr(fused, "ln_elu", lambda *a: fused_calls.append(1) or real(*a))
     agent = _agent(f"run.precision={precision}", seed=3)
     agent.train_step(_batch())
     pol = Policy(_cfg(f"run.precision={precision}"), K, A, IMG, seed=3)
@@ -248,6 +258,7 @@ def test_policy_matches_agent_policy_given_the_same_weights(precision):
             assert np.array_equal(aa, ap), (t, greedy)
             for key in sa:
                 assert torch.equal(sa[key], sp[key]), key
+    assert bool(fused_calls) == fused_norm
 
 
 def test_is_first_resets_the_latent_and_previous_action():
@@ -328,6 +339,7 @@ def test_learner_benchmark_runs(capsys):
                          "--threads", "0", "--tasks", "3", "--actions", "4"]) == 0
     out = capsys.readouterr().out
     assert "fp32 eager" in out and "fast path" in out and "loss agreement" in out
+    assert "gradient agreement" in out and "LayerNorm weights and biases" in out
     assert "machine:" in out
 
 

@@ -23,6 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mtd.model.fused import norm_act
+
 __all__ = ["MLP", "Encoder", "Decoder", "GRUCell", "ChannelNorm", "DeferredLinear", "activation",
            "conv_sizes", "decoder_size", "init_weights", "LN_EPS"]
 
@@ -62,8 +64,28 @@ def init_weights(module: nn.Module) -> None:
             m.reset_first()
 
 
+class LayerNorm(nn.LayerNorm):
+    """:class:`torch.nn.LayerNorm` that normalises 16-bit CPU inputs in float32.
+
+    CPU autocast leaves ``layer_norm`` on a bf16 input in bf16, and PyTorch's backward of that
+    mixed-type LayerNorm loses most of the weight and bias gradients once there are many rows
+    (48-59 % relative error at 768,800 rows; :mod:`mtd.model.fused`). Where a gradient will
+    be taken, such an input is cast up first (as CUDA autocast does), so the output and the
+    gradients are float32; the next product casts back. Without autograd (acting, the
+    imagination rollout) the bf16 forward is kept: it is accurate, and faster. Large LayerNorm
+    + ELU pairs take the fused kernel of :func:`mtd.model.fused.norm_act` instead. Same
+    parameters and state dict as nn.LayerNorm."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if (x.dtype in (torch.bfloat16, torch.float16) and x.device.type == "cpu"
+                and torch.is_grad_enabled()):
+            return F.layer_norm(x.float(), self.normalized_shape, self.weight, self.bias,
+                                self.eps)
+        return super().forward(x)
+
+
 def norm_layer(kind: str, size: int) -> nn.Module:
-    return nn.LayerNorm(size, eps=LN_EPS) if kind == "layer" else nn.Identity()
+    return LayerNorm(size, eps=LN_EPS) if kind == "layer" else nn.Identity()
 
 
 class MLP(nn.Module):
@@ -80,7 +102,7 @@ class MLP(nn.Module):
         self.out = nn.Linear(units if layers else inp, out)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.out(self.body(x))
+        return self.out(run_layers(self.body, x))
 
 
 class ChannelNorm(nn.Module):
@@ -89,10 +111,30 @@ class ChannelNorm(nn.Module):
 
     def __init__(self, channels: int):
         super().__init__()
-        self.norm = nn.LayerNorm(channels, eps=LN_EPS)
+        self.norm = LayerNorm(channels, eps=LN_EPS)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.norm(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+    def forward(self, x: torch.Tensor, act: nn.Module | None = None) -> torch.Tensor:
+        """``act(LN(x))`` with ``act`` (fused where :func:`mtd.model.fused.norm_act` can),
+        or the LayerNorm alone."""
+        x = x.permute(0, 2, 3, 1)
+        return (self.norm(x) if act is None else norm_act(self.norm, act, x)).permute(0, 3, 1, 2)
+
+
+def run_layers(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """``layers(x)``, with every LayerNorm (or :class:`ChannelNorm`) that is followed by an
+    activation applied together with it through :func:`mtd.model.fused.norm_act`."""
+    mods = list(layers)
+    i = 0
+    while i < len(mods):
+        mod = mods[i]
+        nxt = mods[i + 1] if i + 1 < len(mods) else None
+        if isinstance(mod, ChannelNorm) and nxt is not None:
+            x, i = mod(x, nxt), i + 2
+        elif isinstance(mod, nn.LayerNorm) and nxt is not None:
+            x, i = norm_act(mod, nxt, x), i + 2
+        else:
+            x, i = mod(x), i + 1
+    return x
 
 
 def conv_sizes(size: int, kernels: Sequence[int]) -> list[int]:
@@ -157,7 +199,7 @@ class Encoder(nn.Module):
         self.out_dim = inp * sizes_h[-1] * sizes_w[-1]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x).flatten(1)
+        return run_layers(self.net, x).flatten(1)
 
 
 class Decoder(nn.Module):
@@ -205,7 +247,7 @@ class Decoder(nn.Module):
         x = x.unflatten(-1, (self.k0, self.k0, self.c0)).permute(0, 3, 1, 2)  # NCHW view
         if not self.channels_last:
             x = x.contiguous()
-        return self.net(x)
+        return run_layers(self.net, x)
 
 
 class GRUCell(nn.Module):

@@ -14,6 +14,8 @@
 ``fp32``, ``bf16`` and ``fp16`` force a choice (``fp16`` needs CUDA). Under autocast only
 matrix products and convolutions run in 16 bits; the GRU state and gates, LayerNorms of the
 recurrent state, all sampling, log-probabilities, losses and optimiser state stay float32.
+The other LayerNorms take 16-bit CPU inputs with float32 parameter gradients (PyTorch's own
+bf16 LayerNorm backward gets those wrong): :mod:`mtd.model.fused`.
 """
 
 from __future__ import annotations

@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mtd.model.fused import norm_act
 from mtd.model.nets import DeferredLinear, GRUCell, activation, norm_layer
 
 __all__ = ["RSSM", "uniform", "sample_index", "sample_onehot"]
@@ -119,7 +120,8 @@ class RSSM(nn.Module):
         """``h_t = GRU(act(LN(W_z z + a_in)), h_{t-1})``: (N, deter). ``loop``: the
         :class:`DeferredLinear` replacements of :meth:`loop_linears`."""
         loop = loop or {}
-        x = self.act(self.img_in_norm(loop.get("img_in_stoch", self.img_in_stoch)(z) + a_in))
+        x = norm_act(self.img_in_norm, self.act,
+                     loop.get("img_in_stoch", self.img_in_stoch)(z) + a_in)
         return self.gru(x, h, loop.get("gru"))
 
     def loop_linears(self, dtype: torch.dtype) -> dict[str, DeferredLinear]:
@@ -131,7 +133,7 @@ class RSSM(nn.Module):
 
     def prior_logits(self, h: torch.Tensor) -> torch.Tensor:
         """p(z | h): (..., deter) -> logits (..., stoch, classes)."""
-        x = self.act(self.prior_norm(self.prior_hidden(h)))
+        x = norm_act(self.prior_norm, self.act, self.prior_hidden(h))
         return self.prior_out(x).unflatten(-1, (self.stoch, self.classes))
 
     def posterior_input(self, embed: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
@@ -143,7 +145,7 @@ class RSSM(nn.Module):
                          loop: dict | None = None) -> torch.Tensor:
         """q(z | h, x, tau) from ``h`` (N, deter) and :meth:`posterior_input` (N, hidden)."""
         loop = loop or {}
-        x = self.act(self.post_norm(loop.get("post_h", self.post_h)(h) + post_in))
+        x = norm_act(self.post_norm, self.act, loop.get("post_h", self.post_h)(h) + post_in)
         return loop.get("post_out", self.post_out)(x).unflatten(-1, (self.stoch, self.classes))
 
     def sample(self, logits: torch.Tensor, noise: torch.Tensor | None,

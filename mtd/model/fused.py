@@ -1,0 +1,136 @@
+"""LayerNorm + ELU for bf16 activations on CPU: float32 parameter gradients, in one pass.
+
+Under CPU bf16 autocast, PyTorch (2.13) runs ``layer_norm`` on the bf16 input with float32
+weights, and its backward then gets the weight and bias gradients badly wrong: they are sums
+over all rows (pixels x images), and measured against float32 on the same input and output
+gradient their relative error grows with the row count, 3 % at 1,000 rows, 22 % at 100,000
+and 48-59 % at the 768,800 rows of the paper encoder's first layer (docs/model.md). The input
+gradient is fine (bf16 rounding, 2e-3). Two ways out:
+
+* :class:`mtd.model.nets.LayerNorm` normalises 16-bit CPU inputs in float32, the simple fix,
+  used for small tensors (and whatever this module does not take);
+* :func:`ln_elu` here: LayerNorm and the ELU after it in one compiled pass over the bf16 rows
+  (numba, :mod:`mtd.model.ln_elu_kernels`), float32 statistics and arithmetic rounded once
+  to bf16 at the output, and float32 parameter gradients reduced per block of 128 rows
+  (relative error ~1e-7 against float32 at any row count). Against float32 LayerNorm + ELU
+  in the same process it makes a paper-size update 1.18x faster, a laptop-size one 1.10x;
+  it is also faster than PyTorch's (wrong) bf16 LayerNorm + ELU (1.09x, 1.07x).
+
+Output and input gradient agree with the float32 formula to bf16 rounding (one rounding
+instead of PyTorch's two); NaN propagates. :func:`norm_act` is the entry point: the fused
+kernel for a contiguous bf16 CPU tensor of at least :data:`MIN_ELEMENTS` elements with an
+``nn.LayerNorm`` (float32 parameters) followed by ``nn.ELU(alpha=1)``, outside
+``torch.compile``; otherwise ``act(norm(x))``, so float32 and CUDA runs are plain PyTorch.
+``MTD_FUSED_NORM=0`` in the environment turns the kernel off (float32 LayerNorm then).
+The kernels' first use in a process with a cold numba cache compiles them (~7 s).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = ["norm_act", "ln_elu", "fused_available", "MIN_ELEMENTS"]
+
+MIN_ELEMENTS = 1 << 16  # smaller tensors take the float32 LayerNorm (launch costs dominate)
+_LOCK = threading.Lock()  # one caller at a time into numba's thread pool
+_KERNELS = None
+_AVAILABLE: bool | None = None
+
+
+def _kernels():
+    """(numba, forward kernel, backward kernel), imported (and compiled) on first use."""
+    global _KERNELS
+    if _KERNELS is None:
+        import numba
+
+        from mtd.model import ln_elu_kernels
+
+        _KERNELS = numba, ln_elu_kernels.forward, ln_elu_kernels.backward
+    return _KERNELS
+
+
+def fused_available() -> bool:
+    """Whether :func:`norm_act` may use the kernel: numba importable, ``MTD_FUSED_NORM`` not
+    ``0``/``false``/``no``."""
+    global _AVAILABLE
+    if _AVAILABLE is None:
+        on = os.environ.get("MTD_FUSED_NORM", "1").strip().lower() not in ("0", "false", "no")
+        if on:
+            try:
+                import numba  # noqa: F401
+            except ImportError:
+                on = False
+        _AVAILABLE = on
+    return _AVAILABLE
+
+
+def _bits(t: torch.Tensor) -> np.ndarray:
+    """A contiguous bf16 tensor's memory as a (rows, last dim) uint16 array (no copy)."""
+    return t.view(torch.int16).numpy().view(np.uint16).reshape(-1, t.shape[-1])
+
+
+def _run(kernel, *args) -> None:
+    numba = _kernels()[0]
+    with _LOCK:
+        threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
+        if numba.get_num_threads() != threads:
+            numba.set_num_threads(threads)  # as many threads as PyTorch's intra-op pool
+        kernel(*args)
+
+
+class _LNELU(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, weight, bias, eps):
+        rows = x.numel() // x.shape[-1]
+        y = torch.empty_like(x, memory_format=torch.contiguous_format)
+        mean, rstd = torch.empty(rows), torch.empty(rows)
+        _run(_kernels()[1], _bits(x), weight.detach().numpy(), bias.detach().numpy(),
+             np.float32(eps), _bits(y), mean.numpy(), rstd.numpy())
+        ctx.save_for_backward(x, weight, bias, mean, rstd)
+        return y
+
+    @staticmethod
+    def backward(ctx, dy):
+        from mtd.model.ln_elu_kernels import BLOCK
+
+        x, weight, bias, mean, rstd = ctx.saved_tensors
+        dy = dy.to(torch.bfloat16).contiguous()  # the next layer's bf16 product gives bf16
+        blocks = (mean.numel() + BLOCK - 1) // BLOCK
+        dx = torch.empty_like(x, memory_format=torch.contiguous_format)
+        dgamma, dbeta = torch.empty(blocks, x.shape[-1]), torch.empty(blocks, x.shape[-1])
+        _run(_kernels()[2], _bits(x), _bits(dy), weight.detach().numpy(),
+             bias.detach().numpy(), mean.numpy(), rstd.numpy(), _bits(dx), dgamma.numpy(),
+             dbeta.numpy())
+        return dx, dgamma.sum(0), dbeta.sum(0), None
+
+
+def ln_elu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
+           eps: float) -> torch.Tensor:
+    """``ELU(LayerNorm(x))`` over the last dimension of a contiguous bf16 CPU tensor with
+    float32 ``weight`` and ``bias`` (1-D, the size of the last dimension); bf16 output,
+    differentiable in all three."""
+    if x.dtype != torch.bfloat16 or x.device.type != "cpu" or not x.is_contiguous():
+        raise ValueError(f"ln_elu needs a contiguous bf16 CPU tensor, got {x.dtype} on "
+                         f"{x.device.type} (contiguous: {x.is_contiguous()})")
+    for name, p in (("weight", weight), ("bias", bias)):
+        if p.dtype != torch.float32 or p.device.type != "cpu" or p.shape != x.shape[-1:]:
+            raise ValueError(f"ln_elu needs a float32 CPU {name} of shape "
+                             f"({x.shape[-1]},), got {p.dtype} {tuple(p.shape)}")
+    return _LNELU.apply(x, weight, bias, eps)
+
+
+def norm_act(norm: nn.Module, act: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``act(norm(x))``; with the fused kernel where it applies (see the module docstring)."""
+    if (isinstance(norm, nn.LayerNorm) and type(act) is nn.ELU and act.alpha == 1.0
+            and x.dtype == torch.bfloat16 and x.device.type == "cpu"
+            and x.numel() >= MIN_ELEMENTS and x.is_contiguous()
+            and len(norm.normalized_shape) == 1 and norm.weight is not None
+            and norm.bias is not None and norm.weight.dtype == torch.float32
+            and fused_available() and not torch.compiler.is_compiling()):
+        return ln_elu(x, norm.weight, norm.bias, norm.eps)
+    return act(norm(x))

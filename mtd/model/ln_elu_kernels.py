@@ -6,12 +6,13 @@ first use; numba compiles the kernels once (~7 s) and caches them beside this fi
 
 Each parallel work item takes :data:`BLOCK` rows and keeps a row's values in small float32
 buffers (bf16 -> float32 is a 16-bit shift of the bits; float32 -> bf16 rounds to nearest
-even). ``exp`` is computed as ``2^k * p(f)`` with ``k = round(t / ln 2)`` and a degree-6
-polynomial on ``f in [-1/2, 1/2]`` (relative error < 1e-6; ``2^k`` is built from its exponent
-bits); ``exp(t) - 1`` switches to its Taylor series above ``t = -1/4``, where the subtraction
-would cancel. The backward recomputes the normalised input from the saved mean and inverse
-deviation and writes per-block partial sums of the parameter gradients (``dgamma``,
-``dbeta``: blocks x C), which the caller adds up in float32."""
+even). ``exp`` and ``expm1`` come from one range reduction, ``2^k (1 + expm1(f))`` with a
+degree-6 series for ``expm1(f)`` on ``|f| <= ln2 / 2`` (``2^k`` built from its exponent bits),
+accurate to float32 rounding for small negative inputs too (see :func:`exp_parts`). Every
+inner loop is branch-free, so LLVM vectorises it. The backward recomputes the normalised
+input from the saved mean and inverse deviation and writes per-block partial sums of the
+parameter gradients (``dgamma``, ``dbeta``: blocks x C), which the caller adds up in
+float32."""
 
 import numpy as np
 from numba import njit, prange
@@ -23,32 +24,25 @@ f32, u32 = np.float32, np.uint32
 
 
 @njit(inline="always", fastmath=FAST)
-def exp_parts(t, pb, eb, c):
-    # exp(min(t, 0)) = 2^k * p(f): k = round(t / ln 2), f in [-1/2, 1/2], p of degree 6.
-    z = max(min(t, f32(0.0)), f32(-87.0)) * f32(1.4426950408889634)
-    k = np.floor(z + f32(0.5))
-    f = z - k
-    pb[c] = f32(1.0) + f * (f32(0.69314718) + f * (f32(0.24022651) + f * (
-        f32(0.05550411) + f * (f32(0.00961813) + f * (f32(0.00133336) + f * f32(
-            0.00015404))))))
-    eb[c] = (np.int32(k) + np.int32(127)) << np.int32(23)
-
-
-@njit(inline="always", fastmath=FAST)
-def elu_from(t, e):
-    # t > 0: t; t <= 0: exp(t) - 1 (Taylor near 0, where exp(t) - 1 cancels); NaN: t.
-    small = t * (f32(1.0) + t * (f32(0.5) + t * (f32(1 / 6) + t * (f32(1 / 24) + t * (
-        f32(1 / 120) + t * f32(1 / 720))))))
-    neg = small if t > f32(-0.25) else e - f32(1.0)
-    return neg if t <= f32(0.0) else t
+def exp_parts(t, qb, sb, c):
+    """For u = min(t, 0): stores q and the bits of s = 2^k with exp(u) = s (1 + q), i.e.
+    ``k = round(u / ln 2)``, ``f = u - k ln 2`` in [-ln2/2, ln2/2], ``q = expm1(f)`` (Taylor,
+    degree 6, relative error < 2e-7). Then ``exp(u) = s q + s`` and
+    ``expm1(u) = s q + (s - 1)``, both without cancellation (``s - 1`` is exact)."""
+    u = max(min(t, f32(0.0)), f32(-87.0))
+    k = np.floor(u * f32(1.4426950408889634) + f32(0.5))
+    f = u - k * f32(0.6931471805599453)
+    qb[c] = f * (f32(1.0) + f * (f32(0.5) + f * (f32(1 / 6) + f * (f32(1 / 24) + f * (
+        f32(1 / 120) + f * f32(1 / 720))))))
+    sb[c] = (np.int32(k) + np.int32(127)) << np.int32(23)
 
 
 @njit(inline="always")
 def to_bf16(u):
-    # round to nearest even; NaN stays a (quiet) NaN
-    r = (u + u32(0x7FFF) + ((u >> u32(16)) & u32(1))) >> u32(16)
-    return np.uint16((u >> u32(16)) | u32(0x40)) if (u & u32(0x7FFFFFFF)) > u32(
-        0x7F800000) else np.uint16(r)
+    """float32 bits -> bf16 bits, rounded to nearest even. Branch-free (so it vectorises):
+    NaNs reaching here are quiet (bit 22 set, as every NaN that arithmetic produces), so the
+    rounding carry cannot turn one into infinity."""
+    return np.uint16((u + u32(0x7FFF) + ((u >> u32(16)) & u32(1))) >> u32(16))
 
 
 @njit(parallel=True, fastmath=FAST, cache=True, nogil=True)
@@ -59,9 +53,9 @@ def forward(x, gamma, beta, eps, y, mean, rstd):
         xf = xb.view(f32)
         ob = np.empty(C, f32)
         ou = ob.view(u32)
-        pb = np.empty(C, f32)
-        eb = np.empty(C, np.int32)
-        ef = eb.view(f32)
+        qb = np.empty(C, f32)
+        sb = np.empty(C, np.int32)
+        sf = sb.view(f32)
         for r in range(b * BLOCK, min(rows, (b + 1) * BLOCK)):
             s = f32(0.0)
             for c in range(C):
@@ -77,8 +71,9 @@ def forward(x, gamma, beta, eps, y, mean, rstd):
             rstd[r] = rs
             for c in range(C):
                 t = (xf[c] - m) * rs * gamma[c] + beta[c]
-                exp_parts(t, pb, eb, c)
-                ob[c] = elu_from(t, pb[c] * ef[c])
+                exp_parts(t, qb, sb, c)
+                e = sf[c] * qb[c] + (sf[c] - f32(1.0))
+                ob[c] = e if t <= f32(0.0) else t  # ELU; NaN stays NaN
                 y[r, c] = to_bf16(ou[c])
 
 
@@ -92,9 +87,9 @@ def backward(x, dy, gamma, beta, mean, rstd, dx, dgamma, dbeta):
         gf = gb.view(f32)
         xh = np.empty(C, f32)
         tb = np.empty(C, f32)
-        pb = np.empty(C, f32)
-        eb = np.empty(C, np.int32)
-        ef = eb.view(f32)
+        qb = np.empty(C, f32)
+        sb = np.empty(C, np.int32)
+        sf = sb.view(f32)
         ob = np.empty(C, f32)
         ou = ob.view(u32)
         dg = np.zeros(C, f32)
@@ -107,11 +102,11 @@ def backward(x, dy, gamma, beta, mean, rstd, dx, dgamma, dbeta):
                 xh[c] = (xf[c] - m) * rs
                 t = xh[c] * gamma[c] + beta[c]
                 tb[c] = t
-                exp_parts(t, pb, eb, c)
+                exp_parts(t, qb, sb, c)
             s1 = f32(0.0)
             s2 = f32(0.0)
             for c in range(C):
-                g = gf[c] if tb[c] > f32(0.0) else gf[c] * (pb[c] * ef[c])  # dELU/dt
+                g = gf[c] if tb[c] > f32(0.0) else gf[c] * (sf[c] * qb[c] + sf[c])  # dELU/dt
                 db[c] += g
                 dg[c] += g * xh[c]
                 gg = g * gamma[c]

@@ -13,8 +13,8 @@ gradient is fine (bf16 rounding, 2e-3). Two ways out:
   (numba, :mod:`mtd.model.ln_elu_kernels`), float32 statistics and arithmetic rounded once
   to bf16 at the output, and float32 parameter gradients reduced per block of 128 rows
   (relative error ~1e-7 against float32 at any row count). Against float32 LayerNorm + ELU
-  in the same process it makes a paper-size update 1.18x faster, a laptop-size one 1.10x;
-  it is also faster than PyTorch's (wrong) bf16 LayerNorm + ELU (1.09x, 1.07x).
+  in the same process it makes a paper-size update 1.30x faster, a laptop-size one 1.19x;
+  it is also faster than PyTorch's (wrong) bf16 LayerNorm + ELU (~1.1x at both sizes).
 
 Output and input gradient agree with the float32 formula to bf16 rounding (one rounding
 instead of PyTorch's two); NaN propagates. :func:`norm_act` is the entry point: the fused

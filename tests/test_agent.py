@@ -126,8 +126,17 @@ def test_task_head_learns_the_label_on_a_fixed_batch():
     assert agent.loss_metrics(b)["task_accuracy"] >= 0.9
 
 
-def test_world_model_loss_of_test_config_halves_on_a_fixed_batch():
-    cfg = load_config("test")  # the preset itself, 64x64 images
+@pytest.mark.parametrize("fast", [False, True])
+def test_world_model_loss_of_test_config_halves_on_a_fixed_batch(fast, monkeypatch):
+    # fast: bf16 autocast with every LayerNorm + ELU through mtd.model.fused's kernel
+    if fast and not cpu_has_bf16():
+        pytest.skip("no bf16 matrix instructions on this CPU")
+    overrides = ["run.precision=bf16"] if fast else []
+    if fast:
+        from mtd.model import fused
+
+        monkeypatch.setattr(fused, "MIN_ELEMENTS", 0)
+    cfg = load_config("test", overrides)  # the preset itself, 64x64 images
     agent = Agent(cfg, K, A, (64, 64, 3), device="cpu", seed=0)
     b = random_batch(cfg.replay.batch, cfg.replay.length, K, A, (64, 64, 3), seed=1)
     first = agent.loss_metrics(b)["model_loss"]

@@ -234,3 +234,12 @@ def test_patch_conv_equals_conv2d():
     enc = Encoder((64, 64, 3), 4, (4, 4, 4, 4))
     assert isinstance(enc.net[-3], PatchConv2d)  # only the last (2x2 output) layer
     assert sum(isinstance(m, PatchConv2d) for m in enc.modules()) == 1
+
+
+@pytest.mark.parametrize("layers", [0, 2])
+def test_mlp_on_prefix_equals_the_mlp_on_the_sliced_input(layers):
+    torch.manual_seed(0)
+    mlp = MLP(12, 3, layers, 16)
+    x = torch.randn(2, 5, 12 + 4)
+    x[..., 12:] = torch.eye(4)[torch.randint(0, 4, (2, 5))]  # e.g. a task one-hot
+    assert torch.allclose(mlp.on_prefix(x, 12), mlp(x[..., :12]), atol=1e-6)

@@ -75,9 +75,9 @@ def imagine_and_losses(wm: WorldModel, actor: nn.Module, critic: nn.Module,
     with record_function("mtd/imagine"), torch.no_grad(), precision.autocast():
         inp, actions = imagine(wm, actor, h, z, task, H, generator,
                                precision.dtype or torch.float32)
-        feat = inp[..., :F]
-        reward = wm.reward(feat).squeeze(-1).float()
-        cont_prob = torch.sigmoid(wm.cont(feat).squeeze(-1).float())
+        # the heads on [h, z] read the [h, z, tau] buffer whole (zero weights for tau)
+        reward = wm.reward.on_prefix(inp, F).squeeze(-1).float()
+        cont_prob = torch.sigmoid(wm.cont.on_prefix(inp, F).squeeze(-1).float())
         value = slow_critic(inp).squeeze(-1).float()
     with record_function("mtd/actor_critic_forward"):
         discount = b.discount * torch.cat([cont[None].float(), cont_prob[1:]], 0)

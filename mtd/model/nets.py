@@ -104,6 +104,18 @@ class MLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.out(run_layers(self.body, x))
 
+    def on_prefix(self, x: torch.Tensor, width: int) -> torch.Tensor:
+        """``self(x[..., :width])`` without the strided slice: the first layer's weight is
+        padded with zero columns for the rest of ``x`` (which must be finite). A product over
+        a row-strided view runs at half speed (oneDNN copies or takes a slow path: 32 ms
+        against 13 ms for the reward head's first layer on 16 x 755 imagined states)."""
+        first = self.body[0] if len(self.body) else self.out
+        weight = F.pad(first.weight, (0, x.shape[-1] - width))
+        y = F.linear(x, weight, first.bias)
+        if not len(self.body):
+            return y
+        return self.out(run_layers(self.body[1:], y))
+
 
 class ChannelNorm(nn.Module):
     """LayerNorm over the channels of an NCHW tensor at every pixel (Keras' LayerNormalization

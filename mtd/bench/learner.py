@@ -90,6 +90,8 @@ def _grad_agreement(base, fast, batch) -> list[str]:
              "and output gradients), relative L2 error per parameter:"]
     for title, keys in (("LayerNorm weights and biases", sorted(norms)),
                         ("convolution and linear layers", sorted(set(rel) - norms))):
+        if not keys:  # model.norm: none
+            continue
         worst = max(keys, key=rel.get)
         lines.append(f"  {title:30s} median {statistics.median(rel[k] for k in keys):.2e}  "
                      f"worst {rel[worst]:.2e} ({worst})")

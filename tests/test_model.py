@@ -231,9 +231,65 @@ def test_patch_conv_equals_conv2d():
     torch.testing.assert_close(patch(x), conv(x), atol=1e-5, rtol=1e-5)
     xc = x.contiguous(memory_format=torch.channels_last)
     torch.testing.assert_close(patch(xc), conv(x), atol=1e-5, rtol=1e-5)
+    g = torch.randn(3, 8, 2, 2)
+    grads = []
+    for mod, inp in ((conv, x), (patch, x), (patch, xc)):
+        mod.zero_grad()
+        xi = inp.clone().requires_grad_()
+        mod(xi).backward(g)
+        grads.append((xi.grad, mod.weight.grad.clone(), mod.bias.grad.clone()))
+    for got in grads[1:]:
+        for a, b in zip(grads[0], got):
+            torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-5)
+    patch.zero_grad()
+    xi = x.clone().requires_grad_()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = patch(xi)
+    assert y.dtype is torch.bfloat16
+    y.float().backward(g)
+    for a, b in zip(grads[0], (xi.grad, patch.weight.grad, patch.bias.grad)):
+        assert b.dtype is torch.float32 and ((b - a).norm() / a.norm()).item() < 2e-2
     enc = Encoder((64, 64, 3), 4, (4, 4, 4, 4))
     assert isinstance(enc.net[-3], PatchConv2d)  # only the last (2x2 output) layer
     assert sum(isinstance(m, PatchConv2d) for m in enc.modules()) == 1
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_conv_transpose_gradients_equal_the_stock_module(channels_last):
+    from mtd.model.nets import ConvTranspose2d
+
+    torch.manual_seed(0)
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    ref = torch.nn.ConvTranspose2d(6, 5, 4, stride=2)
+    ours = ConvTranspose2d(6, 5, 4, stride=2)
+    ours.load_state_dict(ref.state_dict())
+    assert list(ours.state_dict()) == ["weight", "bias"]
+    x = torch.randn(3, 6, 7, 7).contiguous(memory_format=fmt)
+    g = torch.randn(3, 5, 16, 16)
+    grads = []
+    for mod in (ref, ours):
+        xi = x.clone().requires_grad_()
+        y = mod(xi)
+        y.backward(g)
+        grads.append((y.detach(), xi.grad, mod.weight.grad, mod.bias.grad))
+    for a, b in zip(*grads):
+        torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-5)
+    # under bf16 autocast: bf16 output, float32 parameter gradients close to float32's
+    ours.zero_grad()
+    xi = x.clone().requires_grad_()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = ours(xi)
+    assert y.dtype is torch.bfloat16
+    y.float().backward(g)
+    assert ours.weight.grad.dtype is torch.float32 and xi.grad.dtype is torch.float32
+    for got, want in ((xi.grad, grads[0][1]), (ours.weight.grad, grads[0][2]),
+                      (ours.bias.grad, grads[0][3])):
+        assert ((got - want).norm() / want.norm()).item() < 2e-2
+    # without autograd: the stock forward
+    with torch.no_grad():
+        torch.testing.assert_close(ours(x), grads[0][0], atol=1e-5, rtol=1e-5)
+    dec = Decoder(32, (64, 64, 3), 4, (5, 5, 6, 6))
+    assert sum(isinstance(m, ConvTranspose2d) for m in dec.modules()) == 3
 
 
 @pytest.mark.parametrize("layers", [0, 2])

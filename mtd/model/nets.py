@@ -43,7 +43,7 @@ def set_conv_memory_format(fmt: torch.memory_format, *modules: nn.Module) -> Non
     which a channels_last weight would turn into a copy per call."""
     for mod in modules:
         for m in mod.modules():
-            if type(m) in (nn.Conv2d, nn.ConvTranspose2d):
+            if type(m) in (nn.Conv2d, nn.ConvTranspose2d, ConvTranspose2d):
                 m.weight.data = m.weight.data.contiguous(memory_format=fmt)
 
 
@@ -174,16 +174,101 @@ class PatchConv2d(nn.Conv2d):
     """A valid-padding convolution computed as patches @ weight: the same function and
     parameters as :class:`torch.nn.Conv2d`, faster where the output has only a few pixels
     (the encoder's last layer, 6x6 -> 2x2: oneDNN's kernels are slow there, 2x in fp32
-    and bf16, measured in docs/model.md)."""
+    and bf16, measured in docs/model.md). The backward adds the patch gradients of the few
+    output pixels into the input gradient directly (13 ms against 55 ms for the backward of
+    ``unfold`` at paper size). Groups 1, dilation 1, no padding."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        kh, kw = self.kernel_size
-        sh, sw = self.stride
-        p = x.permute(0, 2, 3, 1).unfold(1, kh, sh).unfold(2, kw, sw)  # (N, Ho, Wo, C, kh, kw)
-        n, ho, wo = p.shape[:3]
-        y = F.linear(p.reshape(n * ho * wo, -1), self.weight.reshape(self.out_channels, -1),
-                     self.bias)
+        weight, bias = self.weight, self.bias
+        if torch.is_autocast_enabled(x.device.type):
+            dtype = torch.get_autocast_dtype(x.device.type)
+            x, weight = x.to(dtype), weight.to(dtype)
+            bias = None if bias is None else bias.to(dtype)
+        n = x.shape[0]
+        ho, wo = ((x.shape[2 + i] - self.kernel_size[i]) // self.stride[i] + 1 for i in (0, 1))
+        y = _PatchConvFn.apply(x, weight, bias, self)  # (N * Ho * Wo, out)
         return y.view(n, ho, wo, -1).permute(0, 3, 1, 2)  # NCHW view of NHWC memory
+
+
+class _PatchConvFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, weight, bias, mod: PatchConv2d):
+        (kh, kw), (sh, sw) = mod.kernel_size, mod.stride
+        p = x.permute(0, 2, 3, 1).unfold(1, kh, sh).unfold(2, kw, sw)  # (N, Ho, Wo, C, kh, kw)
+        ctx.patch_shape, ctx.x_shape, ctx.stride = p.shape, x.shape, (sh, sw)
+        ctx.has_bias = bias is not None
+        p = p.reshape(-1, p[0, 0, 0].numel())
+        ctx.save_for_backward(p, weight)
+        with torch.autocast(x.device.type, enabled=False):
+            return F.linear(p, weight.reshape(weight.shape[0], -1), bias)
+
+    @staticmethod
+    def backward(ctx, g):
+        p, weight = ctx.saved_tensors
+        w2 = weight.reshape(weight.shape[0], -1)
+        need_x, need_w, need_b = ctx.needs_input_grad[:3]
+        gx = gw = gb = None
+        if need_x:
+            n, ho, wo, c, kh, kw = ctx.patch_shape
+            sh, sw = ctx.stride
+            gp = (g @ w2).view(n, ho, wo, c, kh, kw).permute(0, 1, 2, 4, 5, 3).contiguous()
+            gx = g.new_zeros(n, ctx.x_shape[2], ctx.x_shape[3], c)  # NHWC
+            for i in range(ho):
+                for j in range(wo):
+                    gx[:, i * sh:i * sh + kh, j * sw:j * sw + kw] += gp[:, i, j]
+            gx = gx.permute(0, 3, 1, 2)
+        if need_w:
+            gw = (g.t() @ p).view(weight.shape)
+        if need_b and ctx.has_bias:
+            gb = g.sum(0)
+        return gx, gw, gb, None
+
+
+class ConvTranspose2d(nn.ConvTranspose2d):
+    """:class:`torch.nn.ConvTranspose2d` (same function, parameters and state dict) whose
+    backward on CPU takes the bias gradient as a plain sum over the output gradient.
+
+    oneDNN's transposed-convolution backward with the bias gradient requested is much slower
+    than without it: for the paper decoder's 96 -> 48 layer (800 images, 13x13 -> 30x30,
+    bf16) 206-218 ms against 82-87 ms for the input and weight gradients alone plus 11-15 ms
+    for ``sum`` over the output gradient; in float32 617 ms against 345 + 20 ms (docs/model.md).
+    Autocast is applied here (the inputs are cast to its dtype) since the custom backward runs
+    outside it. Other devices use the stock module."""
+
+    def forward(self, x: torch.Tensor, output_size=None) -> torch.Tensor:
+        if (x.device.type != "cpu" or output_size is not None or self.padding_mode != "zeros"
+                or not torch.is_grad_enabled()):
+            return super().forward(x, output_size)
+        weight, bias = self.weight, self.bias
+        if torch.is_autocast_enabled("cpu"):
+            dtype = torch.get_autocast_dtype("cpu")
+            x, weight = x.to(dtype), weight.to(dtype)
+            bias = None if bias is None else bias.to(dtype)
+        return _ConvTransposeFn.apply(x, weight, bias, self)
+
+
+class _ConvTransposeFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, weight, bias, mod: ConvTranspose2d):
+        ctx.save_for_backward(x, weight)
+        ctx.mod, ctx.has_bias = mod, bias is not None
+        with torch.autocast("cpu", enabled=False):
+            return F.conv_transpose2d(x, weight, bias, mod.stride, mod.padding,
+                                      mod.output_padding, mod.groups, mod.dilation)
+
+    @staticmethod
+    def backward(ctx, g):
+        x, weight = ctx.saved_tensors
+        mod: ConvTranspose2d = ctx.mod
+        need_x, need_w, need_b = ctx.needs_input_grad[:3]
+        gx = gw = gb = None
+        if need_x or need_w:
+            gx, gw, _ = torch.ops.aten.convolution_backward(
+                g, x, weight, None, list(mod.stride), list(mod.padding), list(mod.dilation),
+                True, list(mod.output_padding), mod.groups, [need_x, need_w, False])
+        if need_b and ctx.has_bias:
+            gb = g.sum((0, 2, 3))
+        return gx, gw, gb, None
 
 
 class Encoder(nn.Module):
@@ -237,7 +322,7 @@ class Decoder(nn.Module):
         if n > 1:
             layers += self._post(chans[0], act, norm)
         for i in range(1, n):
-            layers.append(nn.ConvTranspose2d(chans[i - 1], chans[i], kernels[i], stride=2))
+            layers.append(ConvTranspose2d(chans[i - 1], chans[i], kernels[i], stride=2))
             if i < n - 1:
                 layers += self._post(chans[i], act, norm)
         self.net = nn.Sequential(*layers)

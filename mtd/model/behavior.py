@@ -24,6 +24,7 @@ from torch.profiler import record_function
 
 from mtd.config import Config
 from mtd.model import losses as L
+from mtd.model.fused import rollout_fusable, sample_onehot_bf16
 from mtd.model.rssm import sample_index, uniform
 from mtd.model.worldmodel import WorldModel
 
@@ -52,8 +53,13 @@ def imagine(wm: WorldModel, actor: nn.Module, h: torch.Tensor, z: torch.Tensor,
     actions = []
     for t in range(horizon):
         a = sample_index(actor(inp[t]), noise[t, :, -1])
-        h = rssm.transition(h, z, rssm.action_input(a))
-        z = rssm.sample(rssm.prior_logits(h), noise[t, :, :-1])
+        # the action input in the compute dtype, so that LayerNorm + ELU sees one dtype
+        h = rssm.transition(h, z, rssm.action_input(a).to(dtype))
+        logits = rssm.prior_logits(h)
+        if rollout_fusable(logits):  # bf16 one-hot z straight from the bf16 logits
+            z = sample_onehot_bf16(logits, noise[t, :, :-1])
+        else:
+            z = rssm.sample(logits, noise[t, :, :-1])
         inp[t + 1, :, :D], inp[t + 1, :, D:D + Z] = h, z
         actions.append(a)
     return inp, torch.stack(actions)

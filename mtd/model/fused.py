@@ -23,6 +23,14 @@ kernel for a contiguous bf16 CPU tensor of at least :data:`MIN_ELEMENTS` element
 ``torch.compile``; otherwise ``act(norm(x))``, so float32 and CUDA runs are plain PyTorch.
 ``MTD_FUSED_NORM=0`` in the environment turns the kernel off (float32 LayerNorm then).
 The kernels' first use in a process with a cold numba cache compiles them (~7 s).
+
+Two more kernels (:mod:`mtd.model.step_kernels`) serve rollouts without autograd, where
+every step is a few products and many small elementwise passes over (N, 1024)-sized tensors
+(the imagination: N = 755 start states at paper size): :func:`gru_gates` (the GRU's
+LayerNorm, gates and update in one pass: 1.6 ms against 6.1 ms of PyTorch ops per paper-size
+step) and :func:`sample_onehot_bf16` (the prior's one-hot samples, 1.2 ms against 2.7 ms).
+They are taken where :func:`rollout_fusable` holds; the training path with autograd and
+float32 runs keep the PyTorch ops.
 """
 
 from __future__ import annotations
@@ -34,7 +42,8 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["norm_act", "ln_elu", "fused_available", "MIN_ELEMENTS"]
+__all__ = ["norm_act", "ln_elu", "fused_available", "rollout_fusable", "gru_gates",
+           "sample_onehot_bf16", "MIN_ELEMENTS"]
 
 MIN_ELEMENTS = 1 << 16  # smaller tensors take the float32 LayerNorm (launch costs dominate)
 _LOCK = threading.Lock()  # one caller at a time into numba's thread pool
@@ -43,14 +52,16 @@ _AVAILABLE: bool | None = None
 
 
 def _kernels():
-    """(numba, forward kernel, backward kernel), imported (and compiled) on first use."""
+    """(numba, LayerNorm + ELU forward, its backward, GRU gates, one-hot sampler), imported
+    (and compiled) on first use."""
     global _KERNELS
     if _KERNELS is None:
         import numba
 
-        from mtd.model import ln_elu_kernels
+        from mtd.model import ln_elu_kernels, step_kernels
 
-        _KERNELS = numba, ln_elu_kernels.forward, ln_elu_kernels.backward
+        _KERNELS = (numba, ln_elu_kernels.forward, ln_elu_kernels.backward,
+                    step_kernels.gru_gates, step_kernels.sample_onehot_bf16)
     return _KERNELS
 
 
@@ -134,3 +145,57 @@ def norm_act(norm: nn.Module, act: nn.Module, x: torch.Tensor) -> torch.Tensor:
             and fused_available() and not torch.compiler.is_compiling()):
         return ln_elu(x, norm.weight, norm.bias, norm.eps)
     return act(norm(x))
+
+
+# -- rollout steps without autograd (imagination) ----------------------------------------------
+
+def rollout_fusable(x: torch.Tensor) -> bool:
+    """Whether the rollout kernels below take ``x``: a contiguous bf16 CPU tensor of at least
+    :data:`MIN_ELEMENTS` elements, autograd off (they have no backward), kernels available."""
+    return x.numel() >= MIN_ELEMENTS and fused_available() and _rollout_input(x)
+
+
+def _rollout_input(x: torch.Tensor) -> bool:
+    return (x.dtype == torch.bfloat16 and x.device.type == "cpu" and not torch.is_grad_enabled()
+            and x.is_contiguous() and not torch.compiler.is_compiling())
+
+
+def gru_gates(parts: torch.Tensor, norm: nn.LayerNorm, update_bias: float,
+              h: torch.Tensor) -> torch.Tensor:
+    """DreamerV2's GRU after its product, in one pass over the bf16 pre-activations:
+    ``r, c, u = split(norm(parts))``, ``lerp(h, tanh(sigmoid(r) * c), sigmoid(u + update_bias))``
+    in float32 (what :class:`mtd.model.nets.GRUCell` computes with PyTorch ops: one float32
+    copy of ``parts``, a LayerNorm and five elementwise passes). parts (N, 3D) bf16, h (N, D);
+    returns the new state (N, D) float32. No autograd (see :func:`rollout_fusable`)."""
+    if not _rollout_input(parts) or parts.dim() != 2 or parts.shape[1] != 3 * h.shape[-1]:
+        raise ValueError(f"gru_gates needs contiguous bf16 CPU pre-activations (N, 3D) without "
+                         f"autograd and h (N, D); got {parts.dtype} {tuple(parts.shape)}, h "
+                         f"{tuple(h.shape)}")
+    if (norm.weight is None or norm.bias is None or norm.weight.dtype != torch.float32
+            or tuple(norm.normalized_shape) != (parts.shape[1],)):
+        raise ValueError(f"gru_gates needs a LayerNorm over {parts.shape[1]} with float32 "
+                         f"weight and bias")
+    h = h.float().contiguous()
+    out = torch.empty_like(h)
+    _run(_kernels()[3], _bits(parts), norm.weight.detach().numpy(), norm.bias.detach().numpy(),
+         np.float32(norm.eps), np.float32(update_bias), h.numpy(), out.numpy())
+    return out
+
+
+def sample_onehot_bf16(logits: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """One-hot samples of categorical bf16 ``logits`` (N, S, C) at the uniforms ``u`` (N, S),
+    flattened to (N, S * C) bf16: the inverse-CDF sampling of
+    :func:`mtd.model.rssm.sample_index` (float32 softmax, index ``#{cdf < u}``) in one pass,
+    without the float32 copy of the logits, the int64 indices and the one-hot's casts. The
+    CDF is summed in float32 as there, though not in the same order of roundings, so a
+    uniform within a float32 rounding of a CDF step may pick the neighbouring class. No
+    autograd (see :func:`rollout_fusable`)."""
+    if not _rollout_input(logits) or logits.dim() != 3 or tuple(u.shape) != logits.shape[:2]:
+        raise ValueError(f"sample_onehot_bf16 needs contiguous bf16 CPU logits (N, S, C) "
+                         f"without autograd and uniforms (N, S); got {logits.dtype} "
+                         f"{tuple(logits.shape)}, u {tuple(u.shape)}")
+    n, s, c = logits.shape
+    out = torch.empty(n, s * c, dtype=torch.bfloat16)
+    _run(_kernels()[4], _bits(logits).reshape(n, s, c), u.float().contiguous().numpy(),
+         _bits(out))
+    return out

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mtd.model.fused import norm_act
+from mtd.model.fused import gru_gates, norm_act, rollout_fusable
 
 __all__ = ["MLP", "Encoder", "Decoder", "GRUCell", "ChannelNorm", "DeferredLinear", "activation",
            "conv_sizes", "decoder_size", "init_weights", "LN_EPS"]
@@ -362,8 +362,10 @@ class GRUCell(nn.Module):
 
     def forward(self, x: torch.Tensor, h: torch.Tensor, linear=None) -> torch.Tensor:
         """``linear`` replaces :attr:`linear` (a :class:`DeferredLinear` inside a loop)."""
-        parts = (linear or self.linear)(torch.cat([x, h.to(x.dtype)], -1)).float()
-        parts = self.norm(parts)
+        parts = (linear or self.linear)(torch.cat([x, h.to(x.dtype)], -1))
+        if isinstance(self.norm, nn.LayerNorm) and rollout_fusable(parts):
+            return gru_gates(parts, self.norm, self.update_bias, h)  # same math, one pass
+        parts = self.norm(parts.float())
         reset, cand, update = parts.chunk(3, -1)
         cand = torch.tanh(torch.sigmoid(reset) * cand)
         update = torch.sigmoid(update + self.update_bias)

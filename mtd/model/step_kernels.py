@@ -1,0 +1,106 @@
+"""numba kernels of :mod:`mtd.model.fused` for the steps of a rollout without autograd (the
+imagination, acting): DreamerV2's GRU gates after the recurrent product, and inverse-CDF
+sampling of one-hot categoricals.
+
+Inputs are the raw bits of bf16 tensors (uint16, C-contiguous rows); all arithmetic is
+float32. ``exp`` comes from :func:`mtd.model.ln_elu_kernels.exp_parts` (one range reduction,
+branch-free, so the loops vectorise): ``sigmoid(t) = 1 / (1 + e)`` or ``e / (1 + e)`` with
+``e = exp(-|t|)``, and ``tanh(|t|) = -m / (m + 2)`` with ``m = expm1(-2|t|)``, accurate near
+zero too. Imported on first use; compiled once and cached beside this file."""
+
+import numpy as np
+from numba import njit, prange
+
+from mtd.model.ln_elu_kernels import FAST, exp_parts
+
+BLOCK = 32  # rows per parallel work item
+
+f32, u32 = np.float32, np.uint32
+
+
+@njit(parallel=True, fastmath=FAST, cache=True, nogil=True)
+def gru_gates(parts, gamma, beta, eps, update_bias, h, out):
+    """``out = lerp(h, tanh(sigmoid(r) * c), sigmoid(u + update_bias))`` with
+    ``r, c, u = split(LayerNorm(parts))``: parts (N, 3D) bf16 bits, gamma/beta (3D,) and
+    h, out (N, D) float32."""
+    rows, C = parts.shape
+    D = C // 3
+    for b in prange((rows + BLOCK - 1) // BLOCK):
+        xb = np.empty(C, u32)
+        xf = xb.view(f32)
+        qb = np.empty(C, f32)
+        sb = np.empty(C, np.int32)
+        sf = sb.view(f32)
+        tb = np.empty(C, f32)
+        for r in range(b * BLOCK, min(rows, (b + 1) * BLOCK)):
+            s = f32(0.0)
+            for c in range(C):
+                xb[c] = u32(parts[r, c]) << u32(16)
+                s += xf[c]
+            m = s / f32(C)
+            v = f32(0.0)
+            for c in range(C):
+                d = xf[c] - m
+                v += d * d
+            rs = f32(1.0) / np.sqrt(v / f32(C) + eps)
+            for c in range(C):
+                t = (xf[c] - m) * rs * gamma[c] + beta[c]
+                t = t + update_bias if c >= 2 * D else t
+                tb[c] = t
+                exp_parts(-abs(t), qb, sb, c)  # e = exp(-|t|) = s q + s
+            for c in range(D):  # reset gate: sigmoid
+                t = tb[c]
+                e = sf[c] * qb[c] + sf[c]
+                tb[c] = (f32(1.0) if t >= f32(0.0) else e) / (f32(1.0) + e)
+            for c in range(2 * D, C):  # update gate: sigmoid
+                t = tb[c]
+                e = sf[c] * qb[c] + sf[c]
+                tb[c] = (f32(1.0) if t >= f32(0.0) else e) / (f32(1.0) + e)
+            for c in range(D):  # candidate: tanh(reset * cand), via expm1(-2 |x|)
+                x = tb[c] * tb[D + c]
+                exp_parts(f32(-2.0) * abs(x), qb, sb, c)
+            for c in range(D):
+                x = tb[c] * tb[D + c]
+                em = sf[c] * qb[c] + (sf[c] - f32(1.0))  # expm1(-2|x|), in (-1, 0]
+                th = -em / (em + f32(2.0))
+                th = th if x >= f32(0.0) else -th
+                th = x if x != x else th  # NaN stays NaN
+                hv = h[r, c]
+                out[r, c] = hv + tb[2 * D + c] * (th - hv)
+
+
+@njit(parallel=True, fastmath=FAST, cache=True, nogil=True)
+def sample_onehot_bf16(logits, u, out):
+    """One-hot samples by inverting the categorical CDF: logits (N, S, C) bf16 bits, u (N, S)
+    float32 uniforms, out (N, S * C) bf16 bits (1.0 at index #{c: cdf_c < u}, clamped to
+    C - 1; cdf the running sum of softmax(logits) in float32)."""
+    rows, S, C = logits.shape
+    one = np.uint16(0x3F80)  # bf16 1.0
+    for b in prange((rows + BLOCK - 1) // BLOCK):
+        xb = np.empty(C, u32)
+        xf = xb.view(f32)
+        qb = np.empty(C, f32)
+        sb = np.empty(C, np.int32)
+        sf = sb.view(f32)
+        eb = np.empty(C, f32)
+        for r in range(b * BLOCK, min(rows, (b + 1) * BLOCK)):
+            for k in range(S):
+                mx = f32(-np.inf)
+                for c in range(C):
+                    xb[c] = u32(logits[r, k, c]) << u32(16)
+                    mx = max(mx, xf[c])
+                tot = f32(0.0)
+                for c in range(C):
+                    exp_parts(xf[c] - mx, qb, sb, c)
+                    eb[c] = sf[c] * qb[c] + sf[c]
+                    tot += eb[c]
+                thresh = u[r, k] * tot
+                run = f32(0.0)
+                idx = 0
+                for c in range(C):
+                    run += eb[c]
+                    idx += 1 if run < thresh else 0
+                idx = min(idx, C - 1)
+                base = k * C
+                for c in range(C):
+                    out[r, base + c] = one if c == idx else np.uint16(0)

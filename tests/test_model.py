@@ -220,6 +220,19 @@ def test_precision_resolution():
     assert auto.name in ("fp32", "bf16")
 
 
+def _assert_bf16_gradients_close(mod, x, g, want):
+    """Under bf16 autocast: bf16 output, float32 input/weight/bias gradients within 2 % of
+    ``want`` (the float32 ones)."""
+    mod.zero_grad()
+    xi = x.clone().requires_grad_()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = mod(xi)
+    assert y.dtype is torch.bfloat16
+    y.float().backward(g)
+    for got, ref in zip((xi.grad, mod.weight.grad, mod.bias.grad), want):
+        assert got.dtype is torch.float32 and ((got - ref).norm() / ref.norm()).item() < 2e-2
+
+
 def test_patch_conv_equals_conv2d():
     from mtd.model.nets import PatchConv2d
 
@@ -241,14 +254,7 @@ def test_patch_conv_equals_conv2d():
     for got in grads[1:]:
         for a, b in zip(grads[0], got):
             torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-5)
-    patch.zero_grad()
-    xi = x.clone().requires_grad_()
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        y = patch(xi)
-    assert y.dtype is torch.bfloat16
-    y.float().backward(g)
-    for a, b in zip(grads[0], (xi.grad, patch.weight.grad, patch.bias.grad)):
-        assert b.dtype is torch.float32 and ((b - a).norm() / a.norm()).item() < 2e-2
+    _assert_bf16_gradients_close(patch, x, g, grads[0])
     enc = Encoder((64, 64, 3), 4, (4, 4, 4, 4))
     assert isinstance(enc.net[-3], PatchConv2d)  # only the last (2x2 output) layer
     assert sum(isinstance(m, PatchConv2d) for m in enc.modules()) == 1
@@ -274,17 +280,7 @@ def test_conv_transpose_gradients_equal_the_stock_module(channels_last):
         grads.append((y.detach(), xi.grad, mod.weight.grad, mod.bias.grad))
     for a, b in zip(*grads):
         torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-5)
-    # under bf16 autocast: bf16 output, float32 parameter gradients close to float32's
-    ours.zero_grad()
-    xi = x.clone().requires_grad_()
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        y = ours(xi)
-    assert y.dtype is torch.bfloat16
-    y.float().backward(g)
-    assert ours.weight.grad.dtype is torch.float32 and xi.grad.dtype is torch.float32
-    for got, want in ((xi.grad, grads[0][1]), (ours.weight.grad, grads[0][2]),
-                      (ours.bias.grad, grads[0][3])):
-        assert ((got - want).norm() / want.norm()).item() < 2e-2
+    _assert_bf16_gradients_close(ours, x, g, grads[0][1:])
     # without autograd: the stock forward
     with torch.no_grad():
         torch.testing.assert_close(ours(x), grads[0][0], atol=1e-5, rtol=1e-5)

@@ -45,28 +45,42 @@ def to_bf16(u):
     return np.uint16((u + u32(0x7FFF) + ((u >> u32(16)) & u32(1))) >> u32(16))
 
 
+@njit(inline="always")
+def row_scratch(C):
+    """A parallel work item's row buffers: the input bits and their float32 view, and
+    :func:`exp_parts`' ``q`` and ``s`` (as int32 bits and their float32 view)."""
+    xb = np.empty(C, u32)
+    qb = np.empty(C, f32)
+    sb = np.empty(C, np.int32)
+    return xb, xb.view(f32), qb, sb, sb.view(f32)
+
+
+@njit(inline="always", fastmath=FAST)
+def load_row_stats(x, r, xb, xf, eps):
+    """Loads row ``r`` of the bf16 bits ``x`` into ``xb`` (as float32, view ``xf``) and returns
+    its LayerNorm mean and inverse standard deviation (two passes, float32)."""
+    C = x.shape[1]
+    s = f32(0.0)
+    for c in range(C):
+        xb[c] = u32(x[r, c]) << u32(16)
+        s += xf[c]
+    m = s / f32(C)
+    v = f32(0.0)
+    for c in range(C):
+        d = xf[c] - m
+        v += d * d
+    return m, f32(1.0) / np.sqrt(v / f32(C) + eps)
+
+
 @njit(parallel=True, fastmath=FAST, cache=True, nogil=True)
 def forward(x, gamma, beta, eps, y, mean, rstd):
     rows, C = x.shape
     for b in prange((rows + BLOCK - 1) // BLOCK):
-        xb = np.empty(C, u32)
-        xf = xb.view(f32)
+        xb, xf, qb, sb, sf = row_scratch(C)
         ob = np.empty(C, f32)
         ou = ob.view(u32)
-        qb = np.empty(C, f32)
-        sb = np.empty(C, np.int32)
-        sf = sb.view(f32)
         for r in range(b * BLOCK, min(rows, (b + 1) * BLOCK)):
-            s = f32(0.0)
-            for c in range(C):
-                xb[c] = u32(x[r, c]) << u32(16)
-                s += xf[c]
-            m = s / f32(C)
-            v = f32(0.0)
-            for c in range(C):
-                d = xf[c] - m
-                v += d * d
-            rs = f32(1.0) / np.sqrt(v / f32(C) + eps)
+            m, rs = load_row_stats(x, r, xb, xf, eps)
             mean[r] = m
             rstd[r] = rs
             for c in range(C):
@@ -81,15 +95,11 @@ def forward(x, gamma, beta, eps, y, mean, rstd):
 def backward(x, dy, gamma, beta, mean, rstd, dx, dgamma, dbeta):
     rows, C = x.shape
     for b in prange((rows + BLOCK - 1) // BLOCK):
-        xb = np.empty(C, u32)
-        xf = xb.view(f32)
+        xb, xf, qb, sb, sf = row_scratch(C)
         gb = np.empty(C, u32)
         gf = gb.view(f32)
         xh = np.empty(C, f32)
         tb = np.empty(C, f32)
-        qb = np.empty(C, f32)
-        sb = np.empty(C, np.int32)
-        sf = sb.view(f32)
         ob = np.empty(C, f32)
         ou = ob.view(u32)
         dg = np.zeros(C, f32)

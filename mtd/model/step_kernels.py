@@ -11,7 +11,7 @@ zero too. Imported on first use; compiled once and cached beside this file."""
 import numpy as np
 from numba import njit, prange
 
-from mtd.model.ln_elu_kernels import FAST, exp_parts
+from mtd.model.ln_elu_kernels import FAST, exp_parts, load_row_stats, row_scratch
 
 BLOCK = 32  # rows per parallel work item
 
@@ -26,23 +26,10 @@ def gru_gates(parts, gamma, beta, eps, update_bias, h, out):
     rows, C = parts.shape
     D = C // 3
     for b in prange((rows + BLOCK - 1) // BLOCK):
-        xb = np.empty(C, u32)
-        xf = xb.view(f32)
-        qb = np.empty(C, f32)
-        sb = np.empty(C, np.int32)
-        sf = sb.view(f32)
+        xb, xf, qb, sb, sf = row_scratch(C)
         tb = np.empty(C, f32)
         for r in range(b * BLOCK, min(rows, (b + 1) * BLOCK)):
-            s = f32(0.0)
-            for c in range(C):
-                xb[c] = u32(parts[r, c]) << u32(16)
-                s += xf[c]
-            m = s / f32(C)
-            v = f32(0.0)
-            for c in range(C):
-                d = xf[c] - m
-                v += d * d
-            rs = f32(1.0) / np.sqrt(v / f32(C) + eps)
+            m, rs = load_row_stats(parts, r, xb, xf, eps)
             for c in range(C):
                 t = (xf[c] - m) * rs * gamma[c] + beta[c]
                 t = t + update_bias if c >= 2 * D else t
@@ -77,11 +64,7 @@ def sample_onehot_bf16(logits, u, out):
     rows, S, C = logits.shape
     one = np.uint16(0x3F80)  # bf16 1.0
     for b in prange((rows + BLOCK - 1) // BLOCK):
-        xb = np.empty(C, u32)
-        xf = xb.view(f32)
-        qb = np.empty(C, f32)
-        sb = np.empty(C, np.int32)
-        sf = sb.view(f32)
+        xb, xf, qb, sb, sf = row_scratch(C)
         eb = np.empty(C, f32)
         for r in range(b * BLOCK, min(rows, (b + 1) * BLOCK)):
             for k in range(S):

@@ -233,7 +233,7 @@ def _assert_bf16_gradients_close(mod, x, g, want):
         assert got.dtype is torch.float32 and ((got - ref).norm() / ref.norm()).item() < 2e-2
 
 
-def test_patch_conv_equals_conv2d():
+def test_patch_conv_equals_conv2d(monkeypatch):
     from mtd.model.nets import PatchConv2d
 
     torch.manual_seed(0)
@@ -255,6 +255,10 @@ def test_patch_conv_equals_conv2d():
         for a, b in zip(grads[0], got):
             torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-5)
     _assert_bf16_gradients_close(patch, x, g, grads[0])
+    with monkeypatch.context() as mp:  # under torch.compile: plain ops for the compiler
+        mp.setattr(torch.compiler, "is_compiling", lambda: True)
+        mp.setattr("mtd.model.nets._PatchConvFn.apply", None)  # must not be taken
+        torch.testing.assert_close(patch(xc), conv(x), atol=1e-5, rtol=1e-5)
     enc = Encoder((64, 64, 3), 4, (4, 4, 4, 4))
     assert isinstance(enc.net[-3], PatchConv2d)  # only the last (2x2 output) layer
     assert sum(isinstance(m, PatchConv2d) for m in enc.modules()) == 1

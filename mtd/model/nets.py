@@ -179,6 +179,8 @@ class PatchConv2d(nn.Conv2d):
     ``unfold`` at paper size). Groups 1, dilation 1, no padding."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.compiler.is_compiling():  # plain ops for the compiler to fuse
+            return self._forward_plain(x)
         weight, bias = self.weight, self.bias
         if torch.is_autocast_enabled(x.device.type):
             dtype = torch.get_autocast_dtype(x.device.type)
@@ -189,13 +191,24 @@ class PatchConv2d(nn.Conv2d):
         y = _PatchConvFn.apply(x, weight, bias, self)  # (N * Ho * Wo, out)
         return y.view(n, ho, wo, -1).permute(0, 3, 1, 2)  # NCHW view of NHWC memory
 
+    def patches(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, C, H, W) -> the (N, Ho, Wo, C, kh, kw) view of its patches."""
+        (kh, kw), (sh, sw) = self.kernel_size, self.stride
+        return x.permute(0, 2, 3, 1).unfold(1, kh, sh).unfold(2, kw, sw)
+
+    def _forward_plain(self, x: torch.Tensor) -> torch.Tensor:
+        p = self.patches(x)
+        n, ho, wo = p.shape[:3]
+        y = F.linear(p.reshape(n * ho * wo, -1), self.weight.reshape(self.out_channels, -1),
+                     self.bias)
+        return y.view(n, ho, wo, -1).permute(0, 3, 1, 2)
+
 
 class _PatchConvFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, weight, bias, mod: PatchConv2d):
-        (kh, kw), (sh, sw) = mod.kernel_size, mod.stride
-        p = x.permute(0, 2, 3, 1).unfold(1, kh, sh).unfold(2, kw, sw)  # (N, Ho, Wo, C, kh, kw)
-        ctx.patch_shape, ctx.x_shape, ctx.stride = p.shape, x.shape, (sh, sw)
+        p = mod.patches(x)
+        ctx.patch_shape, ctx.x_shape, ctx.stride = p.shape, x.shape, mod.stride
         ctx.has_bias = bias is not None
         p = p.reshape(-1, p[0, 0, 0].numel())
         ctx.save_for_backward(p, weight)
@@ -237,7 +250,7 @@ class ConvTranspose2d(nn.ConvTranspose2d):
 
     def forward(self, x: torch.Tensor, output_size=None) -> torch.Tensor:
         if (x.device.type != "cpu" or output_size is not None or self.padding_mode != "zeros"
-                or not torch.is_grad_enabled()):
+                or not torch.is_grad_enabled() or torch.compiler.is_compiling()):
             return super().forward(x, output_size)
         weight, bias = self.weight, self.bias
         if torch.is_autocast_enabled("cpu"):

@@ -170,6 +170,17 @@ _KERNEL_HINT = ("image sizes and fitting kernels: 64 -> encoder [4,4,4,4], decod
                 "32 -> encoder [4,4,4], decoder [5,6,6]; 16 -> encoder [4,4], decoder [5,8]")
 
 
+def _autocast_inputs(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None):
+    """``x``, ``weight``, ``bias`` cast to the autocast dtype of ``x``'s device if autocast is
+    on there (what autocast does for a convolution); for custom autograd Functions, whose
+    bodies run with autocast off."""
+    dev = x.device.type
+    if not torch.is_autocast_enabled(dev):
+        return x, weight, bias
+    dtype = torch.get_autocast_dtype(dev)
+    return x.to(dtype), weight.to(dtype), None if bias is None else bias.to(dtype)
+
+
 class PatchConv2d(nn.Conv2d):
     """A valid-padding convolution computed as patches @ weight: the same function and
     parameters as :class:`torch.nn.Conv2d`, faster where the output has only a few pixels
@@ -181,11 +192,7 @@ class PatchConv2d(nn.Conv2d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if torch.compiler.is_compiling():  # plain ops for the compiler to fuse
             return self._forward_plain(x)
-        weight, bias = self.weight, self.bias
-        if torch.is_autocast_enabled(x.device.type):
-            dtype = torch.get_autocast_dtype(x.device.type)
-            x, weight = x.to(dtype), weight.to(dtype)
-            bias = None if bias is None else bias.to(dtype)
+        x, weight, bias = _autocast_inputs(x, self.weight, self.bias)
         n = x.shape[0]
         ho, wo = ((x.shape[2 + i] - self.kernel_size[i]) // self.stride[i] + 1 for i in (0, 1))
         y = _PatchConvFn.apply(x, weight, bias, self)  # (N * Ho * Wo, out)
@@ -252,11 +259,7 @@ class ConvTranspose2d(nn.ConvTranspose2d):
         if (x.device.type != "cpu" or output_size is not None or self.padding_mode != "zeros"
                 or not torch.is_grad_enabled() or torch.compiler.is_compiling()):
             return super().forward(x, output_size)
-        weight, bias = self.weight, self.bias
-        if torch.is_autocast_enabled("cpu"):
-            dtype = torch.get_autocast_dtype("cpu")
-            x, weight = x.to(dtype), weight.to(dtype)
-            bias = None if bias is None else bias.to(dtype)
+        x, weight, bias = _autocast_inputs(x, self.weight, self.bias)
         return _ConvTransposeFn.apply(x, weight, bias, self)
 
 

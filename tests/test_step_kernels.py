@@ -109,7 +109,7 @@ def test_imagination_with_and_without_the_rollout_kernels(monkeypatch):
 
     calls = []
     real = fused.sample_onehot_bf16
-    monkeypatch.setattr("mtd.model.behavior.sample_onehot_bf16",
+    monkeypatch.setattr("mtd.model.rssm.sample_onehot_bf16",
                         lambda *a: calls.append(1) or real(*a))
     monkeypatch.setattr(fused, "MIN_ELEMENTS", 0)
     inp_fast, act_fast = run()

@@ -24,7 +24,6 @@ from torch.profiler import record_function
 
 from mtd.config import Config
 from mtd.model import losses as L
-from mtd.model.fused import rollout_fusable, sample_onehot_bf16
 from mtd.model.rssm import sample_index, uniform
 from mtd.model.worldmodel import WorldModel
 
@@ -55,11 +54,7 @@ def imagine(wm: WorldModel, actor: nn.Module, h: torch.Tensor, z: torch.Tensor,
         a = sample_index(actor(inp[t]), noise[t, :, -1])
         # the action input in the compute dtype, so that LayerNorm + ELU sees one dtype
         h = rssm.transition(h, z, rssm.action_input(a).to(dtype))
-        logits = rssm.prior_logits(h)
-        if rollout_fusable(logits):  # bf16 one-hot z straight from the bf16 logits
-            z = sample_onehot_bf16(logits, noise[t, :, :-1])
-        else:
-            z = rssm.sample(logits, noise[t, :, :-1])
+        z = rssm.sample(rssm.prior_logits(h), noise[t, :, :-1], compact=True)
         inp[t + 1, :, :D], inp[t + 1, :, D:D + Z] = h, z
         actions.append(a)
     return inp, torch.stack(actions)

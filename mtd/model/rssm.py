@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mtd.model.fused import norm_act
+from mtd.model.fused import norm_act, rollout_fusable, sample_onehot_bf16
 from mtd.model.nets import DeferredLinear, GRUCell, activation, norm_layer
 
 __all__ = ["RSSM", "uniform", "sample_index", "sample_onehot"]
@@ -149,8 +149,14 @@ class RSSM(nn.Module):
         return loop.get("post_out", self.post_out)(x).unflatten(-1, (self.stoch, self.classes))
 
     def sample(self, logits: torch.Tensor, noise: torch.Tensor | None,
-               straight_through: bool = False) -> torch.Tensor:
-        """(N, stoch, classes) logits, (N, stoch) uniforms -> flat one-hot z (N, zdim) float32."""
+               straight_through: bool = False, compact: bool = False) -> torch.Tensor:
+        """(N, stoch, classes) logits, (N, stoch) uniforms -> flat one-hot z (N, zdim) float32.
+        ``compact``: the one-hot may come in the logits' bf16 instead (exact for 0/1), straight
+        from :func:`mtd.model.fused.sample_onehot_bf16` where that applies (a rollout without
+        autograd: the imagination)."""
+        if (compact and not straight_through and noise is not None
+                and rollout_fusable(logits)):
+            return sample_onehot_bf16(logits, noise)
         return sample_onehot(logits, noise, straight_through).flatten(-2)
 
     # -- sequences -----------------------------------------------------------------------------

@@ -2,12 +2,17 @@
 
 Importing :mod:`mtd` registers ``mtd/MultiTaskCrafter-v0`` with gymnasium. The learning core
 (:mod:`mtd.envs`, :mod:`mtd.records`, :mod:`mtd.replay`, :mod:`mtd.model`, :mod:`mtd.metrics`)
-never imports Ray; :mod:`mtd.runtime` holds every Ray actor.
+never imports Ray; :mod:`mtd.runtime` holds every Ray actor. On AVX-512 CPUs it also lets
+numba use 512-bit vectors (:mod:`mtd.numba_target`).
 """
 
-import gymnasium as _gym
+from mtd.numba_target import prefer_wide_vectors as _prefer_wide_vectors
 
-from mtd.tasks import TASKS
+_prefer_wide_vectors()  # before anything imports numba (crafter's opensimplex does)
+
+import gymnasium as _gym  # noqa: E402
+
+from mtd.tasks import TASKS  # noqa: E402
 
 __version__ = "0.1.0"
 __all__ = ["TASKS", "__version__"]

@@ -22,8 +22,15 @@ import torch
 
 from mtd.bench.common import machine
 from mtd.config import apply_overrides, load_config
+from mtd.numba_target import FLAG
 
 TERMS = ("image_loss", "reward_loss", "cont_loss", "task_loss", "kl_loss", "model_loss")
+
+
+def _numba_vectors() -> str:
+    """The vector preference numba compiles with (see :mod:`mtd.numba_target`)."""
+    features = os.environ.get("NUMBA_CPU_FEATURES", "")
+    return "512-bit" if FLAG in features.split(",") else "LLVM's default"
 
 
 def _agent(cfg, precision: str, args):
@@ -155,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     fast = _agent(cfg, cfg.run.precision, args)
     print(f"fast path: precision {cfg.run.precision} -> {fast.precision.name} on "
           f"{fast.device}, channels_last {fast.precision.channels_last}, "
-          f"compile {cfg.run.compile}")
+          f"compile {cfg.run.compile}, numba vectors {_numba_vectors()}")
     if not args.skip_fp32:
         base = _agent(cfg, "fp32", args)
         ref = base.loss_metrics(batch, seed=0)

@@ -265,23 +265,30 @@ def test_patch_conv_equals_conv2d(monkeypatch):
 
 
 @pytest.mark.parametrize("channels_last", [False, True])
-def test_conv_transpose_gradients_equal_the_stock_module(channels_last):
+@pytest.mark.parametrize("size,kernel,stride", [(7, 4, 2), (5, 5, 2), (4, (4, 3), (2, 1))])
+def test_conv_transpose_gradients_equal_the_stock_module(channels_last, size, kernel, stride,
+                                                         monkeypatch):
+    from mtd.model import nets
     from mtd.model.nets import ConvTranspose2d
 
     torch.manual_seed(0)
     fmt = torch.channels_last if channels_last else torch.contiguous_format
-    ref = torch.nn.ConvTranspose2d(6, 5, 4, stride=2)
-    ours = ConvTranspose2d(6, 5, 4, stride=2)
+    ref = torch.nn.ConvTranspose2d(6, 5, kernel, stride=stride)
+    ours = ConvTranspose2d(6, 5, kernel, stride=stride)
     ours.load_state_dict(ref.state_dict())
     assert list(ours.state_dict()) == ["weight", "bias"]
-    x = torch.randn(3, 6, 7, 7).contiguous(memory_format=fmt)
-    g = torch.randn(3, 5, 16, 16)
+    x = torch.randn(3, 6, size, size).contiguous(memory_format=fmt)
+    g = torch.randn_like(ref(x))
+    windows = []  # which backward ran: the window products for inputs of <= 25 pixels
+    real = nets._window_backward
+    monkeypatch.setattr(nets, "_window_backward", lambda *a: windows.append(1) or real(*a))
     grads = []
     for mod in (ref, ours):
         xi = x.clone().requires_grad_()
         y = mod(xi)
         y.backward(g)
         grads.append((y.detach(), xi.grad, mod.weight.grad, mod.bias.grad))
+    assert len(windows) == (size * size <= nets.WINDOW_PIXELS)
     for a, b in zip(*grads):
         torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-5)
     _assert_bf16_gradients_close(ours, x, g, grads[0][1:])

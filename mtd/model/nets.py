@@ -278,13 +278,52 @@ class _ConvTransposeFn(torch.autograd.Function):
         mod: ConvTranspose2d = ctx.mod
         need_x, need_w, need_b = ctx.needs_input_grad[:3]
         gx = gw = gb = None
-        if need_x or need_w:
+        if (need_x or need_w) and _window_backward_applies(x, mod):
+            gx, gw = _window_backward(g, x, weight, mod.stride, need_x, need_w)
+        elif need_x or need_w:
             gx, gw, _ = torch.ops.aten.convolution_backward(
                 g, x, weight, None, list(mod.stride), list(mod.padding), list(mod.dilation),
                 True, list(mod.output_padding), mod.groups, [need_x, need_w, False])
         if need_b and ctx.has_bias:
             gb = g.sum((0, 2, 3))
         return gx, gw, gb, None
+
+
+WINDOW_PIXELS = 25  # inputs of at most this many pixels take _window_backward
+
+
+def _window_backward_applies(x: torch.Tensor, mod: nn.ConvTranspose2d) -> bool:
+    return (x.shape[2] * x.shape[3] <= WINDOW_PIXELS and mod.groups == 1
+            and tuple(mod.padding) == (0, 0) and tuple(mod.dilation) == (1, 1)
+            and tuple(mod.output_padding) == (0, 0))
+
+
+def _window_backward(g: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, stride,
+                     need_x: bool, need_w: bool):
+    """Input and weight gradients of an unpadded transposed convolution on a small input as
+    two matrix products. Input pixel (i, j) wrote the k x k window at (s i, s j) of the
+    output, so the windows of the output gradient, gathered into one (N H W, k k C_out) matrix
+    (a strided view and one copy), give ``dx = windows @ W^T`` and ``dW = x^T @ windows``
+    with W the (C_in, k k C_out) weight. For the paper decoder's 5x5 -> 13x13 layer
+    (192 -> 96, 800 images) this took 53 ms in bf16 against oneDNN's 86 ms, 147 against
+    205 ms in float32; on its 13x13 -> 30x30 layer the window matrix is 9x the output
+    gradient and oneDNN is 2x faster, hence :data:`WINDOW_PIXELS`."""
+    N, Co, OH, OW = g.shape
+    Ci, _, kh, kw = weight.shape
+    H, W = x.shape[2:]
+    sh, sw = stride
+    gl = g.permute(0, 2, 3, 1).contiguous()  # NHWC; free for a channels_last gradient
+    windows = gl.as_strided((N, H, W, kh, kw, Co),
+                            (OH * OW * Co, sh * OW * Co, sw * Co, OW * Co, Co, 1))
+    windows = windows.reshape(N * H * W, kh * kw * Co)
+    wm = weight.permute(0, 2, 3, 1).reshape(Ci, kh * kw * Co)
+    gx = gw = None
+    if need_x:
+        gx = (windows @ wm.t()).view(N, H, W, Ci).permute(0, 3, 1, 2)
+    if need_w:
+        xl = x.permute(0, 2, 3, 1).reshape(N * H * W, Ci)
+        gw = (xl.t() @ windows).view(Ci, kh, kw, Co).permute(0, 3, 1, 2).contiguous()
+    return gx, gw
 
 
 class Encoder(nn.Module):

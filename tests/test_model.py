@@ -177,6 +177,34 @@ def test_deferred_linear_under_bf16():
     torch.testing.assert_close(lin.weight.grad, want.expand(4, 6), atol=0.1, rtol=0.02)
 
 
+def test_deferred_linear_packed_weights_equal_the_plain_products(monkeypatch):
+    """bf16 loops of <= PACK_ROWS rows multiply with oneDNN-packed weights: the same outputs
+    and gradients as the plain bf16 products (to bf16 rounding), and both packings made."""
+    from mtd.model import nets
+
+    if not nets._packing_available():
+        pytest.skip("this PyTorch has no oneDNN weight packing")
+    torch.manual_seed(0)
+    lin = torch.nn.Linear(64, 96)
+    x = torch.randn(16, 4, 64)
+
+    def run(packed):
+        monkeypatch.setattr(nets, "_PACKING", packed)
+        lin.zero_grad()
+        xi = x.clone().requires_grad_()
+        d = DeferredLinear(lin, torch.bfloat16)
+        out = torch.stack([d(xi[:, t]) for t in range(4)])
+        (out.float() * torch.linspace(-1, 1, 96)).sum().backward()
+        return d, out.float(), xi.grad, lin.weight.grad.clone(), lin.bias.grad.clone()
+
+    d, *got = run(True)
+    assert sorted(d.packed) == ["t", "w"]
+    d_plain, *want = run(False)
+    assert not d_plain.packed
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, atol=2e-2, rtol=1e-2)
+
+
 def test_sampling_is_categorical_and_mode():
     logits = torch.log(torch.tensor([0.1, 0.6, 0.3])).expand(20000, 3)
     u = uniform((20000,), torch.Generator().manual_seed(0))

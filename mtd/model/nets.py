@@ -17,6 +17,7 @@ channels_last (NHWC in memory), where the channel LayerNorm is a free permute.
 
 from __future__ import annotations
 
+import os
 from typing import Sequence
 
 import torch
@@ -434,6 +435,23 @@ def layer_norm_f32(norm: nn.Module, x: torch.Tensor) -> torch.Tensor:
     return x
 
 
+PACK_ROWS = 64  # loops of at most this many rows multiply with packed bf16 weights
+_PACKING: bool | None = None
+
+
+def _packing_available() -> bool:
+    """Whether this PyTorch has oneDNN's linear-weight packing ops (``MTD_PACKED_LINEAR=0``
+    turns them off)."""
+    global _PACKING
+    if _PACKING is None:
+        _PACKING = (os.environ.get("MTD_PACKED_LINEAR", "1").strip().lower()
+                    not in ("0", "false", "no")
+                    and torch.backends.mkldnn.is_available()
+                    and hasattr(torch.ops.mkldnn, "_reorder_linear_weight")
+                    and hasattr(torch.ops.mkldnn, "_linear_pointwise"))
+    return _PACKING
+
+
 class DeferredLinear:
     """A linear layer applied at every step of a loop, whose weight gradient is computed once.
 
@@ -453,6 +471,27 @@ class DeferredLinear:
         self.bias = None if layer.bias is None else layer.bias.detach().to(dtype)
         self.pairs: list[tuple[torch.Tensor, torch.Tensor]] = []
         self.calls = 0
+        self.packed: dict[str, torch.Tensor] = {}  # oneDNN-packed W and W^T, see _product
+
+    def _product(self, x: torch.Tensor, transposed: bool) -> torch.Tensor:
+        """``x @ W^T (+ b)``, or ``x @ W`` for the input gradient. A bf16 CPU loop at a small
+        batch multiplies with the weight reordered once into oneDNN's blocked layout (what
+        ``torch.compile``'s CPU freezing does, through the same ops): oneDNN otherwise
+        reorders the weight at every call. At the paper loop's 16 rows: the GRU's product
+        316 us against 512 (forward) and 305 against 594 (input gradient), the 1024 x 1024
+        ones 49 against 115 and 48 against 136; packing all four weights both ways ~12 ms
+        per update, once (docs/model.md)."""
+        if not (x.shape[0] <= PACK_ROWS and self.weight.dtype == torch.bfloat16
+                and x.device.type == "cpu" and _packing_available()):
+            if transposed:
+                return x @ self.weight
+            return F.linear(x, self.weight, self.bias)
+        key = "t" if transposed else "w"
+        if key not in self.packed:
+            w = self.weight.t() if transposed else self.weight
+            self.packed[key] = torch.ops.mkldnn._reorder_linear_weight(w, x.shape[0])
+        return torch.ops.mkldnn._linear_pointwise(
+            x.contiguous(), self.packed[key], None if transposed else self.bias, "none", [], "")
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         index = self.calls
@@ -468,14 +507,14 @@ class _DeferredLinearFn(torch.autograd.Function):
         xc = x.to(lin.weight.dtype)
         ctx.lin, ctx.index, ctx.x_dtype = lin, index, x.dtype
         ctx.save_for_backward(xc)
-        return F.linear(xc, lin.weight, lin.bias)
+        return lin._product(xc, transposed=False)
 
     @staticmethod
     def backward(ctx, g):
         (xc,) = ctx.saved_tensors
         lin: DeferredLinear = ctx.lin
         g = g.to(lin.weight.dtype)
-        gx = (g @ lin.weight).to(ctx.x_dtype) if ctx.needs_input_grad[0] else None
+        gx = lin._product(g, transposed=True).to(ctx.x_dtype) if ctx.needs_input_grad[0] else None
         lin.pairs.append((xc, g))
         gw = gb = None
         if ctx.index == 0:  # the last backward of the loop: all pairs are in

@@ -31,37 +31,43 @@ LayerNorm, gates and update in one pass: 1.6 ms against 6.1 ms of PyTorch ops pe
 step) and :func:`sample_onehot_bf16` (the prior's one-hot samples, 1.2 ms against 2.7 ms).
 They are taken where :func:`rollout_fusable` holds; the training path with autograd and
 float32 runs keep the PyTorch ops.
+
+Two layout copies (:mod:`mtd.model.layout_kernels`) stand in for strided ``contiguous()``
+copies that PyTorch makes slowly: :func:`transposed` (a weight's transpose, for its packed
+input-gradient product) and :func:`windows` (the window matrix of a transposed
+convolution's gradient).
 """
 
 from __future__ import annotations
 
 import os
 import threading
+from types import SimpleNamespace
 
 import numpy as np
 import torch
 from torch import nn
 
 __all__ = ["norm_act", "ln_elu", "fused_available", "rollout_fusable", "gru_gates",
-           "sample_onehot_bf16", "MIN_ELEMENTS"]
+           "sample_onehot_bf16", "transposed", "windows", "MIN_ELEMENTS"]
 
 MIN_ELEMENTS = 1 << 16  # smaller tensors take the float32 LayerNorm (launch costs dominate)
 _LOCK = threading.Lock()  # one caller at a time into numba's thread pool
 _KERNELS = None
 _AVAILABLE: bool | None = None
+_NUMBA: bool | None = None
 
 
-def _kernels():
-    """(numba, LayerNorm + ELU forward, its backward, GRU gates, one-hot sampler), imported
-    (and compiled) on first use."""
+def _kernels() -> SimpleNamespace:
+    """numba and the kernel modules, imported (and compiled) on first use."""
     global _KERNELS
     if _KERNELS is None:
         import numba
 
-        from mtd.model import ln_elu_kernels, step_kernels
+        from mtd.model import layout_kernels, ln_elu_kernels, step_kernels
 
-        _KERNELS = (numba, ln_elu_kernels.forward, ln_elu_kernels.backward,
-                    step_kernels.gru_gates, step_kernels.sample_onehot_bf16)
+        _KERNELS = SimpleNamespace(numba=numba, ln_elu=ln_elu_kernels, step=step_kernels,
+                                   layout=layout_kernels)
     return _KERNELS
 
 
@@ -71,13 +77,21 @@ def fused_available() -> bool:
     global _AVAILABLE
     if _AVAILABLE is None:
         on = os.environ.get("MTD_FUSED_NORM", "1").strip().lower() not in ("0", "false", "no")
-        if on:
-            try:
-                import numba  # noqa: F401
-            except ImportError:
-                on = False
-        _AVAILABLE = on
+        _AVAILABLE = on and numba_available()
     return _AVAILABLE
+
+
+def numba_available() -> bool:
+    """Whether numba imports (the layout copies below need nothing else)."""
+    global _NUMBA
+    if _NUMBA is None:
+        try:
+            import numba  # noqa: F401
+
+            _NUMBA = True
+        except ImportError:
+            _NUMBA = False
+    return _NUMBA
 
 
 def _bits(t: torch.Tensor) -> np.ndarray:
@@ -86,7 +100,7 @@ def _bits(t: torch.Tensor) -> np.ndarray:
 
 
 def _run(kernel, *args) -> None:
-    numba = _kernels()[0]
+    numba = _kernels().numba
     with _LOCK:
         threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
         if numba.get_num_threads() != threads:
@@ -100,7 +114,7 @@ class _LNELU(torch.autograd.Function):
         rows = x.numel() // x.shape[-1]
         y = torch.empty_like(x, memory_format=torch.contiguous_format)
         mean, rstd = torch.empty(rows), torch.empty(rows)
-        _run(_kernels()[1], _bits(x), weight.detach().numpy(), bias.detach().numpy(),
+        _run(_kernels().ln_elu.forward, _bits(x), weight.detach().numpy(), bias.detach().numpy(),
              np.float32(eps), _bits(y), mean.numpy(), rstd.numpy())
         ctx.save_for_backward(x, weight, bias, mean, rstd)
         return y
@@ -114,7 +128,7 @@ class _LNELU(torch.autograd.Function):
         blocks = (mean.numel() + BLOCK - 1) // BLOCK
         dx = torch.empty_like(x, memory_format=torch.contiguous_format)
         dgamma, dbeta = torch.empty(blocks, x.shape[-1]), torch.empty(blocks, x.shape[-1])
-        _run(_kernels()[2], _bits(x), _bits(dy), weight.detach().numpy(),
+        _run(_kernels().ln_elu.backward, _bits(x), _bits(dy), weight.detach().numpy(),
              bias.detach().numpy(), mean.numpy(), rstd.numpy(), _bits(dx), dgamma.numpy(),
              dbeta.numpy())
         return dx, dgamma.sum(0), dbeta.sum(0), None
@@ -177,7 +191,7 @@ def gru_gates(parts: torch.Tensor, norm: nn.LayerNorm, update_bias: float,
                          f"weight and bias")
     h = h.float().contiguous()
     out = torch.empty_like(h)
-    _run(_kernels()[3], _bits(parts), norm.weight.detach().numpy(), norm.bias.detach().numpy(),
+    _run(_kernels().step.gru_gates, _bits(parts), norm.weight.detach().numpy(), norm.bias.detach().numpy(),
          np.float32(norm.eps), np.float32(update_bias), h.numpy(), out.numpy())
     return out
 
@@ -196,6 +210,52 @@ def sample_onehot_bf16(logits: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
                          f"{tuple(logits.shape)}, u {tuple(u.shape)}")
     n, s, c = logits.shape
     out = torch.empty(n, s * c, dtype=torch.bfloat16)
-    _run(_kernels()[4], _bits(logits).reshape(n, s, c), u.float().contiguous().numpy(),
+    _run(_kernels().step.sample_onehot_bf16, _bits(logits).reshape(n, s, c), u.float().contiguous().numpy(),
          _bits(out))
+    return out
+
+
+# -- layout copies -----------------------------------------------------------------------------
+
+def _raw(t: torch.Tensor) -> np.ndarray:
+    """A contiguous CPU tensor's memory as a numpy array of its shape (16-bit types as uint16)."""
+    if t.element_size() == 2 and t.dtype in (torch.bfloat16, torch.float16):
+        return t.view(torch.int16).numpy().view(np.uint16)
+    return t.numpy()
+
+
+def _layout_copy(x: torch.Tensor) -> bool:
+    return (x.device.type == "cpu" and x.dtype in (torch.bfloat16, torch.float16, torch.float32)
+            and numba_available() and not torch.compiler.is_compiling())
+
+
+def transposed(w: torch.Tensor) -> torch.Tensor:
+    """``w.t().contiguous()`` of a 2-D tensor; by tiles in numba for CPU bf16/fp16/float32
+    (PyTorch copies a transposed 16-bit matrix element by element: 7.0 ms against 3.3 ms for
+    the paper GRU's 3072 x 2048 bf16 weight)."""
+    if w.dim() != 2 or not _layout_copy(w):
+        return w.t().contiguous()
+    out = w.new_empty(w.shape[1], w.shape[0])
+    _run(_kernels().layout.transpose, _raw(w.contiguous()), _raw(out))
+    return out
+
+
+def windows(x: torch.Tensor, size: tuple[int, int], kernel: tuple[int, int],
+            stride: tuple[int, int]) -> torch.Tensor:
+    """The ``kernel`` windows of an NHWC tensor x (N, OH, OW, C) at ``stride``, at the
+    ``size`` = (H, W) grid of window origins: (N, H, W, kh, kw, C), element
+    ``[n, i, j, a, b] = x[n, s_h i + a, s_w j + b]``. In numba for CPU bf16/fp16/float32
+    (18.3 ms against 3.9 ms for the paper decoder's 5x5 grid of 5x5 windows over
+    800 x 13 x 13 x 96 bf16, as a strided view's ``contiguous()``)."""
+    N, OH, OW, C = x.shape
+    (H, W), (kh, kw), (sh, sw) = size, kernel, stride
+    if sh * (H - 1) + kh > OH or sw * (W - 1) + kw > OW:
+        raise ValueError(f"windows {kernel} at stride {stride} on a {size} grid do not fit in "
+                         f"{OH} x {OW}")
+    if not _layout_copy(x):
+        x = x.contiguous()
+        return x.as_strided((N, H, W, kh, kw, C),
+                            (OH * OW * C, sh * OW * C, sw * C, OW * C, C, 1)).contiguous()
+    out = x.new_empty(N, H, W, kh, kw, C)
+    _run(_kernels().layout.windows, _raw(x.contiguous()), _raw(out), sh, sw)
     return out

@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mtd.model import fused
 from mtd.model.fused import gru_gates, norm_act, rollout_fusable
 
 __all__ = ["MLP", "Encoder", "Decoder", "GRUCell", "ChannelNorm", "DeferredLinear", "activation",
@@ -304,19 +305,17 @@ def _window_backward(g: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, str
     """Input and weight gradients of an unpadded transposed convolution on a small input as
     two matrix products. Input pixel (i, j) wrote the k x k window at (s i, s j) of the
     output, so the windows of the output gradient, gathered into one (N H W, k k C_out) matrix
-    (a strided view and one copy), give ``dx = windows @ W^T`` and ``dW = x^T @ windows``
+    (:func:`mtd.model.fused.windows`), give ``dx = windows @ W^T`` and ``dW = x^T @ windows``
     with W the (C_in, k k C_out) weight. For the paper decoder's 5x5 -> 13x13 layer
-    (192 -> 96, 800 images) this took 53 ms in bf16 against oneDNN's 86 ms, 147 against
-    205 ms in float32; on its 13x13 -> 30x30 layer the window matrix is 9x the output
+    (192 -> 96, 800 images) this took 37 ms in bf16 against oneDNN's 72 ms, 151 against
+    162 ms in float32; on its 13x13 -> 30x30 layer the window matrix is 9x the output
     gradient and oneDNN is 2x faster, hence :data:`WINDOW_PIXELS`."""
     N, Co, OH, OW = g.shape
     Ci, _, kh, kw = weight.shape
     H, W = x.shape[2:]
     sh, sw = stride
     gl = g.permute(0, 2, 3, 1).contiguous()  # NHWC; free for a channels_last gradient
-    windows = gl.as_strided((N, H, W, kh, kw, Co),
-                            (OH * OW * Co, sh * OW * Co, sw * Co, OW * Co, Co, 1))
-    windows = windows.reshape(N * H * W, kh * kw * Co)
+    windows = fused.windows(gl, (H, W), (kh, kw), (sh, sw)).view(N * H * W, kh * kw * Co)
     wm = weight.permute(0, 2, 3, 1).reshape(Ci, kh * kw * Co)
     gx = gw = None
     if need_x:
@@ -479,8 +478,9 @@ class DeferredLinear:
         ``torch.compile``'s CPU freezing does, through the same ops): oneDNN otherwise
         reorders the weight at every call. At the paper loop's 16 rows: the GRU's product
         316 us against 512 (forward) and 305 against 594 (input gradient), the 1024 x 1024
-        ones 49 against 115 and 48 against 136; packing all four weights both ways ~12 ms
-        per update, once (docs/model.md)."""
+        ones 49 against 115 and 48 against 136; packing all four weights both ways (W^T
+        transposed by :func:`mtd.model.fused.transposed`) ~9 ms per update, once
+        (docs/model.md)."""
         if not (x.shape[0] <= PACK_ROWS and self.weight.dtype == torch.bfloat16
                 and x.device.type == "cpu" and _packing_available()):
             if transposed:
@@ -488,7 +488,7 @@ class DeferredLinear:
             return F.linear(x, self.weight, self.bias)
         key = "t" if transposed else "w"
         if key not in self.packed:
-            w = self.weight.t() if transposed else self.weight
+            w = fused.transposed(self.weight) if transposed else self.weight
             self.packed[key] = torch.ops.mkldnn._reorder_linear_weight(w, x.shape[0])
         return torch.ops.mkldnn._linear_pointwise(
             x.contiguous(), self.packed[key], None if transposed else self.bias, "none", [], "")

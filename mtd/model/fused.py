@@ -191,8 +191,9 @@ def gru_gates(parts: torch.Tensor, norm: nn.LayerNorm, update_bias: float,
                          f"weight and bias")
     h = h.float().contiguous()
     out = torch.empty_like(h)
-    _run(_kernels().step.gru_gates, _bits(parts), norm.weight.detach().numpy(), norm.bias.detach().numpy(),
-         np.float32(norm.eps), np.float32(update_bias), h.numpy(), out.numpy())
+    _run(_kernels().step.gru_gates, _bits(parts), norm.weight.detach().numpy(),
+         norm.bias.detach().numpy(), np.float32(norm.eps), np.float32(update_bias), h.numpy(),
+         out.numpy())
     return out
 
 
@@ -210,8 +211,8 @@ def sample_onehot_bf16(logits: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
                          f"{tuple(logits.shape)}, u {tuple(u.shape)}")
     n, s, c = logits.shape
     out = torch.empty(n, s * c, dtype=torch.bfloat16)
-    _run(_kernels().step.sample_onehot_bf16, _bits(logits).reshape(n, s, c), u.float().contiguous().numpy(),
-         _bits(out))
+    _run(_kernels().step.sample_onehot_bf16, _bits(logits).reshape(n, s, c),
+         u.float().contiguous().numpy(), _bits(out))
     return out
 
 

@@ -1,11 +1,12 @@
-"""numba copies of 16-bit data into another layout, where PyTorch's strided copy is slow.
+"""numba copies of tensors into another layout, where PyTorch's strided copy is slow.
 
-Arrays are raw 16-bit bits (uint16, C-contiguous), so bf16 and fp16 tensors alike; imported
-on first use through :mod:`mtd.model.fused` (compiled once, cached beside this file).
+Arrays are C-contiguous: the raw bits of 16-bit tensors (uint16, so bf16 and fp16 alike) or
+float32; numba compiles each element type once (cached beside this file). Called through
+:mod:`mtd.model.fused`.
 
 * :func:`transpose`: a (R, C) matrix into (C, R), in 64 x 64 tiles. PyTorch's
   ``w.t().contiguous()`` of a bf16 matrix copies element by element across the rows
-  (5.7 ms for the paper GRU's 3072 x 2048 weight).
+  (7.0 ms against 3.3 ms here for the paper GRU's 3072 x 2048 weight).
 * :func:`windows`: the k x k windows of an NHWC image at stride s (the rows of
   :func:`mtd.model.nets._window_backward`'s window matrix).
 """

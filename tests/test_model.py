@@ -3,11 +3,14 @@
 import pytest
 import torch
 
-from mtd.config import load_config
 from mtd.model.nets import MLP, Decoder, DeferredLinear, Encoder, GRUCell, init_weights
 from mtd.model.precision import resolve_precision
 from mtd.model.rssm import RSSM, sample_index, sample_onehot, uniform
-from mtd.model.worldmodel import WorldModel
+
+try:
+    from model_helpers import small_world_model
+except ImportError:  # tests imported as a package
+    from tests.model_helpers import small_world_model
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
@@ -217,14 +220,7 @@ def test_sampling_is_categorical_and_mode():
 
 
 def test_world_model_loss_terms_and_dtypes():
-    from mtd.model.batch import batch_to_tensors, random_batch
-
-    cfg = load_config("test", ["model.encoder_kernels=[4,4,4]", "model.decoder_kernels=[5,6,6]"])
-    torch.manual_seed(0)
-    wm = WorldModel(cfg, 3, 5, (32, 32, 3))
-    init_weights(wm)
-    data = batch_to_tensors(random_batch(4, 6, 3, 5, (32, 32, 3)), torch.device("cpu"))
-    noise = uniform((6, 4, cfg.model.stoch), torch.Generator().manual_seed(0))
+    cfg, wm, data, noise = small_world_model(4, 6)
     loss, metrics, (h, z) = wm.loss(data, noise, cfg)
     assert loss.dim() == 0 and loss.dtype == torch.float32 and loss.requires_grad
     for k in ("image_loss", "reward_loss", "cont_loss", "task_loss", "kl_loss", "kl",

@@ -49,7 +49,8 @@ import torch
 from torch import nn
 
 __all__ = ["norm_act", "ln_elu", "fused_available", "rollout_fusable", "gru_gates",
-           "sample_onehot_bf16", "transposed", "windows", "MIN_ELEMENTS"]
+           "sample_onehot_bf16", "transposed", "windows", "images_fusable", "preprocess_bf16",
+           "image_nll", "MIN_ELEMENTS"]
 
 MIN_ELEMENTS = 1 << 16  # smaller tensors take the float32 LayerNorm (launch costs dominate)
 _LOCK = threading.Lock()  # one caller at a time into numba's thread pool
@@ -64,10 +65,10 @@ def _kernels() -> SimpleNamespace:
     if _KERNELS is None:
         import numba
 
-        from mtd.model import layout_kernels, ln_elu_kernels, step_kernels
+        from mtd.model import image_kernels, layout_kernels, ln_elu_kernels, step_kernels
 
         _KERNELS = SimpleNamespace(numba=numba, ln_elu=ln_elu_kernels, step=step_kernels,
-                                   layout=layout_kernels)
+                                   layout=layout_kernels, image=image_kernels)
     return _KERNELS
 
 
@@ -260,3 +261,62 @@ def windows(x: torch.Tensor, size: tuple[int, int], kernel: tuple[int, int],
     out = x.new_empty(N, H, W, kh, kw, C)
     _run(_kernels().layout.windows, _raw(x.contiguous()), _raw(out), sh, sw)
     return out
+
+
+# -- images ------------------------------------------------------------------------------------
+
+def images_fusable(image: torch.Tensor) -> bool:
+    """Whether :func:`preprocess_bf16` / :func:`image_nll` take these uint8 CPU images."""
+    return (image.dtype == torch.uint8 and image.device.type == "cpu" and image.dim() >= 3
+            and numba_available() and not torch.compiler.is_compiling())
+
+
+def _image_rows(t: torch.Tensor) -> torch.Tensor:
+    return t.contiguous().reshape(-1, t.shape[-3] * t.shape[-2] * t.shape[-1])
+
+
+def preprocess_bf16(image: torch.Tensor) -> torch.Tensor:
+    """``bf16(image / 255 - 0.5)`` of uint8 images (..., H, W, C) in one pass (what autocast's
+    cast of :func:`mtd.model.worldmodel.preprocess_images`' float32 gives, without the three
+    float32 passes and the cast)."""
+    if not images_fusable(image):
+        raise ValueError(f"preprocess_bf16 needs uint8 CPU images (..., H, W, C), got "
+                         f"{image.dtype} {tuple(image.shape)} on {image.device.type}")
+    out = torch.empty(image.shape, dtype=torch.bfloat16)
+    _run(_kernels().image.preprocess_bf16, _image_rows(image).numpy(), _raw(_image_rows(out)))
+    return out
+
+
+class _ImageNLL(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, mean, image):
+        m, img = _image_rows(mean), _image_rows(image)
+        out = torch.empty(img.shape[0])
+        k = _kernels().image
+        _run(k.nll_bf16 if m.dtype == torch.bfloat16 else k.nll_f32, _raw(m), img.numpy(),
+             out.numpy())
+        ctx.save_for_backward(m, img)
+        ctx.mean_shape = mean.shape
+        return out.view(mean.shape[:-3])
+
+    @staticmethod
+    def backward(ctx, g):
+        m, img = ctx.saved_tensors
+        out = torch.empty_like(m)
+        k = _kernels().image
+        _run(k.nll_grad_bf16 if m.dtype == torch.bfloat16 else k.nll_grad_f32, _raw(m),
+             img.numpy(), g.float().contiguous().reshape(-1).numpy(), _raw(out))
+        return out.view(ctx.mean_shape), None
+
+
+def image_nll(mean: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    """:func:`mtd.model.losses.image_nll` of image means (..., H, W, C), float32 or bf16,
+    against uint8 images, the target ``image / 255 - 0.5`` formed on the fly: one pass
+    forward, one backward (the gradient in the means' dtype), instead of a float32 target,
+    a float32 copy of the means and four elementwise passes each way. Sums in float32."""
+    if (not images_fusable(image) or mean.shape != image.shape or mean.device.type != "cpu"
+            or mean.dtype not in (torch.float32, torch.bfloat16)):
+        raise ValueError(f"image_nll needs float32/bf16 CPU means and uint8 CPU images of one "
+                         f"shape, got {mean.dtype} {tuple(mean.shape)} and {image.dtype} "
+                         f"{tuple(image.shape)}")
+    return _ImageNLL.apply(mean, image)

@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from mtd.config import Config
+from mtd.model import fused
 from mtd.model import losses as L
 from mtd.model.nets import MLP, Decoder, Encoder, set_conv_memory_format
 from mtd.model.rssm import RSSM
@@ -75,7 +76,9 @@ class WorldModel(nn.Module):
         all images in one batch."""
         lead = image.shape[:-3]
         x = image.reshape(-1, *image.shape[-3:])
-        if x.dtype == torch.uint8:
+        if x.dtype == torch.uint8 and _cpu_bf16_autocast() and fused.images_fusable(x):
+            x = fused.preprocess_bf16(x)  # what the first convolution would cast to, directly
+        elif x.dtype == torch.uint8:
             x = x.float() / 255.0 - 0.5
         x = x.permute(0, 3, 1, 2)  # NCHW view of NHWC memory: channels_last
         if not self.channels_last:
@@ -92,15 +95,18 @@ class WorldModel(nn.Module):
         image, action = data["image"], data["action"]
         B, T = action.shape
         task, valid, mask = data["task"], data["valid"], data["mask"]
-        target = image.float() / 255.0 - 0.5  # (B, T, H, W, 3), also the encoder's input
-        embed = self.embed(target)  # (B, T, E)
+        embed = self.embed(image)  # (B, T, E)
         h, z, post = self.rssm.observe(embed, action, data["is_first"], task, noise)
         prior = self.rssm.prior_logits(h)  # all steps at once
         feat = torch.cat([h, z], -1)  # float32 (B, T, F)
         flat = feat.reshape(B * T, -1)
         decoder = self.compiled.get("decoder", self.decoder)
         recon = decoder(flat).permute(0, 2, 3, 1).reshape(image.shape)  # NHWC
-        image_nll = L.image_nll(recon, target)  # (B, T)
+        if fused.images_fusable(image) and recon.dtype in (torch.float32, torch.bfloat16):
+            image_nll = fused.image_nll(recon, image)  # (B, T), target formed on the fly
+        else:
+            target = image.float() / 255.0 - 0.5 if image.dtype == torch.uint8 else image
+            image_nll = L.image_nll(recon, target)
         reward = data["reward"]
         if cfg.behavior.reward_transform == "tanh":
             reward = torch.tanh(reward)
@@ -131,6 +137,10 @@ class WorldModel(nn.Module):
                 prior_entropy=L.masked_mean(_entropy(prior), valid),
             )
         return model_loss, metrics, (h, z)
+
+
+def _cpu_bf16_autocast() -> bool:
+    return torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
 
 
 def _entropy(logits: torch.Tensor) -> torch.Tensor:

@@ -78,8 +78,8 @@ class WorldModel(nn.Module):
         x = image.reshape(-1, *image.shape[-3:])
         if x.dtype == torch.uint8 and _cpu_bf16_autocast() and fused.images_fusable(x):
             x = fused.preprocess_bf16(x)  # what the first convolution would cast to, directly
-        elif x.dtype == torch.uint8:
-            x = x.float() / 255.0 - 0.5
+        else:
+            x = _target(x)
         x = x.permute(0, 3, 1, 2)  # NCHW view of NHWC memory: channels_last
         if not self.channels_last:
             x = x.contiguous()
@@ -95,18 +95,20 @@ class WorldModel(nn.Module):
         image, action = data["image"], data["action"]
         B, T = action.shape
         task, valid, mask = data["task"], data["valid"], data["mask"]
-        embed = self.embed(image)  # (B, T, E)
+        # uint8 CPU images: the encoder's input and the image loss come straight from them
+        # (mtd.model.fused); otherwise one float32 target serves both
+        target = None if fused.images_fusable(image) else _target(image)
+        embed = self.embed(image if target is None else target)  # (B, T, E)
         h, z, post = self.rssm.observe(embed, action, data["is_first"], task, noise)
         prior = self.rssm.prior_logits(h)  # all steps at once
         feat = torch.cat([h, z], -1)  # float32 (B, T, F)
         flat = feat.reshape(B * T, -1)
         decoder = self.compiled.get("decoder", self.decoder)
         recon = decoder(flat).permute(0, 2, 3, 1).reshape(image.shape)  # NHWC
-        if fused.images_fusable(image) and recon.dtype in (torch.float32, torch.bfloat16):
+        if target is None and recon.dtype in (torch.float32, torch.bfloat16):
             image_nll = fused.image_nll(recon, image)  # (B, T), target formed on the fly
         else:
-            target = image.float() / 255.0 - 0.5 if image.dtype == torch.uint8 else image
-            image_nll = L.image_nll(recon, target)
+            image_nll = L.image_nll(recon, _target(image) if target is None else target)
         reward = data["reward"]
         if cfg.behavior.reward_transform == "tanh":
             reward = torch.tanh(reward)
@@ -137,6 +139,11 @@ class WorldModel(nn.Module):
                 prior_entropy=L.masked_mean(_entropy(prior), valid),
             )
         return model_loss, metrics, (h, z)
+
+
+def _target(image: torch.Tensor) -> torch.Tensor:
+    """The float32 image target ``x / 255 - 0.5`` (images already float are taken as such)."""
+    return image.float() / 255.0 - 0.5 if image.dtype == torch.uint8 else image
 
 
 def _cpu_bf16_autocast() -> bool:

@@ -97,7 +97,7 @@ def numba_available() -> bool:
 
 def _bits(t: torch.Tensor) -> np.ndarray:
     """A contiguous bf16 tensor's memory as a (rows, last dim) uint16 array (no copy)."""
-    return t.view(torch.int16).numpy().view(np.uint16).reshape(-1, t.shape[-1])
+    return _raw(t).reshape(-1, t.shape[-1])
 
 
 def _run(kernel, *args) -> None:

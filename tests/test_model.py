@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from mtd.model import observe_loop
 from mtd.model.nets import MLP, Decoder, DeferredLinear, Encoder, GRUCell, init_weights
 from mtd.model.precision import resolve_precision
 from mtd.model.rssm import RSSM, sample_index, sample_onehot, uniform
@@ -139,7 +140,9 @@ def test_observe_resets_state_at_is_first():
     torch.testing.assert_close(post[1:2, 3:], post2)
 
 
-def test_deferred_linear_gives_the_same_gradients_as_autograd():
+def test_deferred_linear_gives_the_same_gradients_as_autograd(monkeypatch):
+    # the reference loop of PyTorch ops (the fused loop is tested in test_observe_loop.py)
+    monkeypatch.setattr(observe_loop, "_ENABLED", False)
     r = _rssm()
     embed, action, first, task = _inputs()
     embed.requires_grad_(True)

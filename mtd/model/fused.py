@@ -101,12 +101,18 @@ def _bits(t: torch.Tensor) -> np.ndarray:
 
 
 def _run(kernel, *args) -> None:
-    numba = _kernels().numba
     with _LOCK:
-        threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
-        if numba.get_num_threads() != threads:
-            numba.set_num_threads(threads)  # as many threads as PyTorch's intra-op pool
+        match_threads()
         kernel(*args)
+
+
+def match_threads() -> None:
+    """Gives numba's parallel kernels, in the calling thread, as many threads as PyTorch's
+    intra-op pool."""
+    numba = _kernels().numba
+    threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
+    if numba.get_num_threads() != threads:
+        numba.set_num_threads(threads)
 
 
 class _LNELU(torch.autograd.Function):

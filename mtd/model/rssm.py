@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mtd.model import observe_loop
 from mtd.model.fused import norm_act, rollout_fusable, sample_onehot_bf16
 from mtd.model.nets import DeferredLinear, GRUCell, activation, norm_layer
 
@@ -166,13 +167,25 @@ class RSSM(nn.Module):
         """Posterior states of a batch of sequences.
 
         embed (B, L, E), action (B, L) int64 (the action that led to step t), is_first (B, L)
-        bool, task (B, L, K) float, noise (L, B, stoch, classes) Gumbel. The state starts at
-        zero and is reset to zero (with the previous action) wherever ``is_first``.
+        bool, task (B, L, K) float, noise (L, B, stoch) uniforms or None (the modes). The
+        state starts at zero and is reset to zero (with the previous action) wherever
+        ``is_first``. With autograd on, :mod:`mtd.model.observe_loop` computes the loop where
+        it applies (a CPU model with DreamerV2's LayerNorm and ELU); the PyTorch ops below
+        are the reference it is tested against.
         Returns h (B, L, deter), z (B, L, zdim) with straight-through gradients, and the
         posterior logits (B, L, stoch, classes).
         """
         B, L = action.shape
         keep = (~is_first).to(torch.float32)  # (B, L)
+        loop = None
+        if torch.is_grad_enabled() and self.gru.linear.weight.requires_grad:
+            dev = embed.device.type
+            dtype = (torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev)
+                     else self.gru.linear.weight.dtype)
+            if observe_loop.applies(self, embed, dtype):  # the same loop, hand-differentiated
+                return observe_loop.observe(self, self.posterior_input(embed, task),
+                                            self.action_input(action, keep), keep, noise, dtype)
+            loop = self.loop_linears(dtype)
         # Per-step views via unbind: its backward stacks the L gradients once, where indexing
         # [t] would add a zero-padded (L, B, hidden) gradient per step (O(L^2) traffic).
         post_in = self.posterior_input(embed, task).transpose(0, 1).unbind(0)  # L x (B, hidden)
@@ -181,12 +194,6 @@ class RSSM(nn.Module):
         resets = is_first.any(0).tolist()  # steps where some window resets
         noise = [None] * L if noise is None else noise.unbind(0)  # None: posterior modes
         h, z = self.initial(B, embed.device)
-        loop = None
-        if torch.is_grad_enabled() and self.gru.linear.weight.requires_grad:
-            dev = embed.device.type
-            dtype = (torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev)
-                     else self.gru.linear.weight.dtype)
-            loop = self.loop_linears(dtype)
         hs, zs, logits = [], [], []
         for t in range(L):
             if t > 0 and resets[t]:

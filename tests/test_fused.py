@@ -173,3 +173,70 @@ def test_bf16_networks_layer_norm_gradients_agree_with_float32(monkeypatch, min_
         worst = max(_rel(got[n], ref[n].double()) for n in norms)
         print(type(module).__name__, min_elements, f"worst LayerNorm gradient error {worst:.2e}")
         assert worst < 0.03, (type(module).__name__, worst)
+
+
+def test_ln_elu_with_a_pre_bias_matches_float64():
+    # ELU(LN(x + pre)): pre is the bias of the layer before, added in float32; its gradient
+    # is the float32 column sum of the input gradient
+    x, w, b, dy = _inputs(3000, 48, seed=2)
+    pre = (torch.randn(48, generator=torch.Generator().manual_seed(3)) * 2).requires_grad_()
+    y = fused.ln_elu(x, w, b, LN_EPS, pre)
+    y.backward(dy)
+    x64 = x.detach().double().requires_grad_()
+    p64 = pre.detach().double().requires_grad_()
+    w64, b64 = w.detach().double().requires_grad_(), b.detach().double().requires_grad_()
+    ry = F.elu(F.layer_norm(x64 + p64, (48,), w64, b64, LN_EPS))
+    ry.backward(dy.double())
+    err = (y.detach().double() - ry.detach()).abs()
+    assert bool((err <= 2.0 ** -8 * ry.detach().abs() + 1e-5).all())
+    assert pre.grad.dtype == torch.float32 and pre.grad.shape == (48,)
+    assert _rel(pre.grad, p64.grad) < 1e-5  # summed in float32 before the bf16 rounding
+    assert _rel(x.grad, x64.grad) < 4e-3
+    assert _rel(w.grad, w64.grad) < 1e-5 and _rel(b.grad, b64.grad) < 1e-5
+    with pytest.raises(ValueError, match=r"float32 CPU pre of shape \(48,\)"):
+        fused.ln_elu(x.detach(), w, b, LN_EPS, torch.zeros(47))
+
+
+@pytest.mark.skipif(not cpu_has_bf16(), reason="no bf16 matrix instructions on this CPU")
+def test_decoder_leaves_transposed_convolution_biases_to_the_fused_norm(monkeypatch):
+    """Under bf16 the decoder's transposed convolutions run without their bias and the fused
+    LayerNorm + ELU adds it: the same function and gradients as with the bias in the
+    convolution (to bf16 rounding), and no separate bias sum in the backward."""
+    from mtd.model import nets
+
+    torch.manual_seed(0)
+    dec = nets.Decoder(64, (64, 64, 3), 8, [5, 5, 6, 6])
+    nets.init_weights(dec)
+    dec.channels_last = True  # as the fast path runs it
+    nets.set_conv_memory_format(torch.channels_last, dec)
+    with torch.no_grad():
+        for name, p in dec.named_parameters():
+            if "bias" in name:
+                p.add_(0.5 * torch.randn_like(p))
+    feat, dy = torch.randn(128, 64), torch.randn(128, 3, 64, 64)
+
+    def run(types):
+        monkeypatch.setattr(nets, "FOLD_TYPES", types)
+        return _param_grads(dec, feat, dy, "bf16")
+
+    calls = []
+    real = fused.ln_elu
+    monkeypatch.setattr(fused, "ln_elu", lambda *a: calls.append(a[4] is not None) or real(*a))
+    plain = run(())
+    assert calls == [False] * 3
+    calls.clear()
+    folded = run((nets.ConvTranspose2d,))
+    assert calls == [False, True, True]  # the two inner transposed convolutions' biases
+    ref = _param_grads(dec, feat, dy, "fp32")
+    for name in ref:  # both as close to float32 as each other (bf16 rounding)
+        assert _rel(folded[name], ref[name].double()) < 0.03, name
+        assert _rel(plain[name], ref[name].double()) < 0.03, name
+    for name in ("net.2.bias", "net.5.bias"):  # the folded biases
+        assert _rel(folded[name], plain[name].double()) < 0.02, name
+    # where the kernel does not take the tensor after all, norm_act adds the bias itself
+    monkeypatch.setattr(fused, "MIN_ELEMENTS", 1 << 40)
+    calls.clear()
+    unfused = run((nets.ConvTranspose2d,))
+    assert calls == []
+    for name in ref:
+        assert _rel(unfused[name], ref[name].double()) < 0.03, name

@@ -117,55 +117,68 @@ def match_threads() -> None:
 
 class _LNELU(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x, weight, bias, eps):
-        rows = x.numel() // x.shape[-1]
+    def forward(ctx, x, weight, bias, eps, pre):
+        rows, C = x.numel() // x.shape[-1], x.shape[-1]
         y = torch.empty_like(x, memory_format=torch.contiguous_format)
         mean, rstd = torch.empty(rows), torch.empty(rows)
-        _run(_kernels().ln_elu.forward, _bits(x), weight.detach().numpy(), bias.detach().numpy(),
-             np.float32(eps), _bits(y), mean.numpy(), rstd.numpy())
-        ctx.save_for_backward(x, weight, bias, mean, rstd)
+        pre_ = torch.zeros(C) if pre is None else pre.detach()
+        _run(_kernels().ln_elu.forward, _bits(x), pre_.numpy(), weight.detach().numpy(),
+             bias.detach().numpy(), np.float32(eps), _bits(y), mean.numpy(), rstd.numpy())
+        ctx.save_for_backward(x, weight, bias, mean, rstd, pre_)
+        ctx.has_pre = pre is not None
         return y
 
     @staticmethod
     def backward(ctx, dy):
         from mtd.model.ln_elu_kernels import BLOCK
 
-        x, weight, bias, mean, rstd = ctx.saved_tensors
+        x, weight, bias, mean, rstd, pre = ctx.saved_tensors
         dy = dy.to(torch.bfloat16).contiguous()  # the next layer's bf16 product gives bf16
-        blocks = (mean.numel() + BLOCK - 1) // BLOCK
+        blocks, C = (mean.numel() + BLOCK - 1) // BLOCK, x.shape[-1]
         dx = torch.empty_like(x, memory_format=torch.contiguous_format)
-        dgamma, dbeta = torch.empty(blocks, x.shape[-1]), torch.empty(blocks, x.shape[-1])
-        _run(_kernels().ln_elu.backward, _bits(x), _bits(dy), weight.detach().numpy(),
-             bias.detach().numpy(), mean.numpy(), rstd.numpy(), _bits(dx), dgamma.numpy(),
-             dbeta.numpy())
-        return dx, dgamma.sum(0), dbeta.sum(0), None
+        dgamma, dbeta, dpre = (torch.empty(blocks, C) for _ in range(3))
+        _run(_kernels().ln_elu.backward, _bits(x), pre.numpy(), _bits(dy),
+             weight.detach().numpy(), bias.detach().numpy(), mean.numpy(), rstd.numpy(),
+             _bits(dx), dgamma.numpy(), dbeta.numpy(), dpre.numpy())
+        return dx, dgamma.sum(0), dbeta.sum(0), None, dpre.sum(0) if ctx.has_pre else None
 
 
-def ln_elu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
-           eps: float) -> torch.Tensor:
-    """``ELU(LayerNorm(x))`` over the last dimension of a contiguous bf16 CPU tensor with
-    float32 ``weight`` and ``bias`` (1-D, the size of the last dimension); bf16 output,
-    differentiable in all three."""
+def ln_elu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float,
+           pre: torch.Tensor | None = None) -> torch.Tensor:
+    """``ELU(LayerNorm(x + pre))`` over the last dimension of a contiguous bf16 CPU tensor with
+    float32 ``weight`` and ``bias`` (1-D, the size of the last dimension) and optionally a
+    float32 ``pre``, the bias of the layer before (added in float32, its gradient summed from
+    the float32 input gradient: that layer then needs no bias gradient of its own); bf16
+    output, differentiable in all four."""
     if x.dtype != torch.bfloat16 or x.device.type != "cpu" or not x.is_contiguous():
         raise ValueError(f"ln_elu needs a contiguous bf16 CPU tensor, got {x.dtype} on "
                          f"{x.device.type} (contiguous: {x.is_contiguous()})")
-    for name, p in (("weight", weight), ("bias", bias)):
+    for name, p in (("weight", weight), ("bias", bias), ("pre", pre)):
+        if p is None and name == "pre":
+            continue
         if p.dtype != torch.float32 or p.device.type != "cpu" or p.shape != x.shape[-1:]:
             raise ValueError(f"ln_elu needs a float32 CPU {name} of shape "
                              f"({x.shape[-1]},), got {p.dtype} {tuple(p.shape)}")
-    return _LNELU.apply(x, weight, bias, eps)
+    return _LNELU.apply(x, weight, bias, eps, pre)
 
 
-def norm_act(norm: nn.Module, act: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """``act(norm(x))``; with the fused kernel where it applies (see the module docstring)."""
-    if (isinstance(norm, nn.LayerNorm) and type(act) is nn.ELU and act.alpha == 1.0
+def norm_act(norm: nn.Module, act: nn.Module, x: torch.Tensor,
+             pre: torch.Tensor | None = None) -> torch.Tensor:
+    """``act(norm(x + pre))`` (``pre`` a bias over the last dimension, or None); with the fused
+    kernel where it applies (see the module docstring)."""
+    if fusable(norm, act, x):
+        return ln_elu(x, norm.weight, norm.bias, norm.eps, pre)
+    return act(norm(x if pre is None else x + pre))
+
+
+def fusable(norm: nn.Module, act: nn.Module, x: torch.Tensor) -> bool:
+    """Whether :func:`norm_act` takes the fused kernel for ``act(norm(x))``."""
+    return (isinstance(norm, nn.LayerNorm) and type(act) is nn.ELU and act.alpha == 1.0
             and x.dtype == torch.bfloat16 and x.device.type == "cpu"
             and x.numel() >= MIN_ELEMENTS and x.is_contiguous()
             and len(norm.normalized_shape) == 1 and norm.weight is not None
             and norm.bias is not None and norm.weight.dtype == torch.float32
-            and fused_available() and not torch.compiler.is_compiling()):
-        return ln_elu(x, norm.weight, norm.bias, norm.eps)
-    return act(norm(x))
+            and fused_available() and not torch.compiler.is_compiling())
 
 
 # -- rollout steps without autograd (imagination) ----------------------------------------------

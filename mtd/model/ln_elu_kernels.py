@@ -73,14 +73,27 @@ def load_row_stats(x, r, xb, xf, eps):
 
 
 @njit(parallel=True, fastmath=FAST, cache=True, nogil=True)
-def forward(x, gamma, beta, eps, y, mean, rstd):
+def forward(x, pre, gamma, beta, eps, y, mean, rstd):
+    """``y = ELU(LayerNorm(x + pre))`` over rows: x, y (rows, C) bf16 bits, ``pre`` (C,) a
+    float32 bias added first (the bias of the layer before, zeros for none), mean and rstd
+    (rows,) saved for the backward."""
     rows, C = x.shape
     for b in prange((rows + BLOCK - 1) // BLOCK):
         xb, xf, qb, sb, sf = row_scratch(C)
         ob = np.empty(C, f32)
         ou = ob.view(u32)
         for r in range(b * BLOCK, min(rows, (b + 1) * BLOCK)):
-            m, rs = load_row_stats(x, r, xb, xf, eps)
+            s = f32(0.0)
+            for c in range(C):
+                xb[c] = u32(x[r, c]) << u32(16)
+                xf[c] += pre[c]
+                s += xf[c]
+            m = s / f32(C)
+            v = f32(0.0)
+            for c in range(C):
+                d = xf[c] - m
+                v += d * d
+            rs = f32(1.0) / np.sqrt(v / f32(C) + eps)
             mean[r] = m
             rstd[r] = rs
             for c in range(C):
@@ -92,7 +105,10 @@ def forward(x, gamma, beta, eps, y, mean, rstd):
 
 
 @njit(parallel=True, fastmath=FAST, cache=True, nogil=True)
-def backward(x, dy, gamma, beta, mean, rstd, dx, dgamma, dbeta):
+def backward(x, pre, dy, gamma, beta, mean, rstd, dx, dgamma, dbeta, dpre):
+    """Gradients of :func:`forward`: dx (rows, C) bf16 bits, and per block of rows the
+    float32 partial sums of the parameters' gradients dgamma, dbeta and of ``pre``'s, dpre
+    (blocks, C): the sum of the input gradient before its rounding."""
     rows, C = x.shape
     for b in prange((rows + BLOCK - 1) // BLOCK):
         xb, xf, qb, sb, sf = row_scratch(C)
@@ -104,12 +120,13 @@ def backward(x, dy, gamma, beta, mean, rstd, dx, dgamma, dbeta):
         ou = ob.view(u32)
         dg = np.zeros(C, f32)
         db = np.zeros(C, f32)
+        dp = np.zeros(C, f32)
         for r in range(b * BLOCK, min(rows, (b + 1) * BLOCK)):
             m, rs = mean[r], rstd[r]
             for c in range(C):
                 xb[c] = u32(x[r, c]) << u32(16)
                 gb[c] = u32(dy[r, c]) << u32(16)
-                xh[c] = (xf[c] - m) * rs
+                xh[c] = (xf[c] + pre[c] - m) * rs
                 t = xh[c] * gamma[c] + beta[c]
                 tb[c] = t
                 exp_parts(t, qb, sb, c)
@@ -126,6 +143,8 @@ def backward(x, dy, gamma, beta, mean, rstd, dx, dgamma, dbeta):
             a, bb = s1 / f32(C), s2 / f32(C)
             for c in range(C):
                 ob[c] = rs * (ob[c] - a - xh[c] * bb)
+                dp[c] += ob[c]
                 dx[r, c] = to_bf16(ou[c])
         dgamma[b, :] = dg
         dbeta[b, :] = db
+        dpre[b, :] = dp

@@ -127,11 +127,15 @@ class ChannelNorm(nn.Module):
         super().__init__()
         self.norm = LayerNorm(channels, eps=LN_EPS)
 
-    def forward(self, x: torch.Tensor, act: nn.Module | None = None) -> torch.Tensor:
-        """``act(LN(x))`` with ``act`` (fused where :func:`mtd.model.fused.norm_act` can),
-        or the LayerNorm alone."""
+    def forward(self, x: torch.Tensor, act: nn.Module | None = None,
+                pre: torch.Tensor | None = None) -> torch.Tensor:
+        """``act(LN(x + pre))`` with ``act`` (fused where :func:`mtd.model.fused.norm_act`
+        can; ``pre`` a per-channel bias, the previous layer's, or None), or the LayerNorm
+        alone."""
         x = x.permute(0, 2, 3, 1)
-        return (self.norm(x) if act is None else norm_act(self.norm, act, x)).permute(0, 3, 1, 2)
+        if act is None:
+            return self.norm(x if pre is None else x + pre).permute(0, 3, 1, 2)
+        return norm_act(self.norm, act, x, pre).permute(0, 3, 1, 2)
 
 
 def run_layers(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
@@ -142,13 +146,39 @@ def run_layers(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
     while i < len(mods):
         mod = mods[i]
         nxt = mods[i + 1] if i + 1 < len(mods) else None
-        if isinstance(mod, ChannelNorm) and nxt is not None:
+        if isinstance(nxt, ChannelNorm) and i + 2 < len(mods) and _folds_bias(mod, mods[i + 2], x):
+            x, i = nxt(_without_bias(mod, x), mods[i + 2], pre=mod.bias), i + 3
+        elif isinstance(mod, ChannelNorm) and nxt is not None:
             x, i = mod(x, nxt), i + 2
         elif isinstance(mod, nn.LayerNorm) and nxt is not None:
             x, i = norm_act(mod, nxt, x), i + 2
         else:
             x, i = mod(x), i + 1
     return x
+
+
+FOLD_TYPES: tuple = ()  # set below: the convolutions whose bias the fused norm takes
+
+
+def _folds_bias(mod: nn.Module, act: nn.Module, x: torch.Tensor) -> bool:
+    """Whether convolution ``mod``, followed by a channel LayerNorm and ``act``, leaves its bias
+    to the fused LayerNorm + ELU kernel (:func:`mtd.model.fused.ln_elu`'s ``pre``): under CPU
+    bf16 autocast, where that kernel runs. The kernel adds the bias in float32 and sums its
+    gradient from the float32 input gradient it computes anyway, which spares the convolution's
+    backward a pass over its output gradient (``sum`` over 800 x 48 x 30 x 30 bf16: 12-14 ms
+    at paper size). Should the kernel not apply after all, :func:`norm_act` adds the bias."""
+    return (type(mod) in FOLD_TYPES and mod.bias is not None and x.device.type == "cpu"
+            and mod.padding_mode == "zeros" and type(act) is nn.ELU and act.alpha == 1.0
+            and torch.is_autocast_enabled("cpu")
+            and torch.get_autocast_dtype("cpu") == torch.bfloat16
+            and fused.fused_available() and not torch.compiler.is_compiling())
+
+
+def _without_bias(mod: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``mod(x)`` without ``mod``'s bias (a convolution or transposed convolution)."""
+    if isinstance(mod, ConvTranspose2d):
+        return mod.forward(x, bias=False)
+    return F.conv2d(x, mod.weight, None, mod.stride, mod.padding, mod.dilation, mod.groups)
 
 
 def conv_sizes(size: int, kernels: Sequence[int]) -> list[int]:
@@ -257,12 +287,16 @@ class ConvTranspose2d(nn.ConvTranspose2d):
     Autocast is applied here (the inputs are cast to its dtype) since the custom backward runs
     outside it. Other devices use the stock module."""
 
-    def forward(self, x: torch.Tensor, output_size=None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, output_size=None, bias: bool = True) -> torch.Tensor:
+        """``bias=False`` leaves the bias out (for :func:`_folds_bias`)."""
         if (x.device.type != "cpu" or output_size is not None or self.padding_mode != "zeros"
                 or not torch.is_grad_enabled() or torch.compiler.is_compiling()):
-            return super().forward(x, output_size)
-        x, weight, bias = _autocast_inputs(x, self.weight, self.bias)
-        return _ConvTransposeFn.apply(x, weight, bias, self)
+            if bias:
+                return super().forward(x, output_size)
+            return F.conv_transpose2d(x, self.weight, None, self.stride, self.padding,
+                                      self.output_padding, self.groups, self.dilation)
+        x, weight, b = _autocast_inputs(x, self.weight, self.bias if bias else None)
+        return _ConvTransposeFn.apply(x, weight, b, self)
 
 
 class _ConvTransposeFn(torch.autograd.Function):
@@ -324,6 +358,9 @@ def _window_backward(g: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, str
         xl = x.permute(0, 2, 3, 1).reshape(N * H * W, Ci)
         gw = (xl.t() @ windows).view(Ci, kh, kw, Co).permute(0, 3, 1, 2).contiguous()
     return gx, gw
+
+
+FOLD_TYPES = (ConvTranspose2d,)  # the encoder's convolutions gained nothing (oneDNN sums inside)
 
 
 class Encoder(nn.Module):

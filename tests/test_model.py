@@ -333,3 +333,40 @@ def test_mlp_on_prefix_equals_the_mlp_on_the_sliced_input(layers):
     x = torch.randn(2, 5, 12 + 4)
     x[..., 12:] = torch.eye(4)[torch.randint(0, 4, (2, 5))]  # e.g. a task one-hot
     assert torch.allclose(mlp.on_prefix(x, 12), mlp(x[..., :12]), atol=1e-6)
+
+
+def test_wide_linear_under_bf16_takes_the_transposed_copy_and_matches_nn_linear(monkeypatch):
+    from mtd.model import nets
+
+    torch.manual_seed(0)
+    lin = nets.Linear(nets.WIDE_INPUT + 6, 24)
+    ref = torch.nn.Linear(nets.WIDE_INPUT + 6, 24)
+    ref.load_state_dict(lin.state_dict())
+    x = torch.randn(3, 70, nets.WIDE_INPUT + 6, requires_grad=True)
+    dy = torch.randn(3, 70, 24)
+    calls = []
+    real = nets.fused.transposed
+    monkeypatch.setattr(nets.fused, "transposed", lambda t: calls.append(t.shape) or real(t))
+
+    def grads(mod, bf16):
+        mod.zero_grad()
+        x.grad = None
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            y = mod(x)
+        y.float().backward(dy)
+        return y.detach().float(), x.grad.clone(), mod.weight.grad.clone(), mod.bias.grad.clone()
+
+    for bf16 in (False, True):
+        calls.clear()
+        got, want = grads(lin, bf16), grads(ref, bf16)
+        assert calls == ([(210, 24)] if bf16 else [])  # the custom backward only under bf16
+        for a, b in zip(got, want):
+            assert a.dtype == b.dtype
+            torch.testing.assert_close(a, b, atol=0.05 if bf16 else 1e-6, rtol=0.02 if bf16 else 1e-5)
+    assert lin.weight.grad.dtype == torch.float32
+    # narrow layers keep PyTorch's backward
+    calls.clear()
+    small = nets.Linear(64, 8)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        small(torch.randn(5, 64)).float().sum().backward()
+    assert calls == [] and small.weight.grad is not None

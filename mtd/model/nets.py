@@ -27,8 +27,8 @@ from torch import nn
 from mtd.model import fused
 from mtd.model.fused import gru_gates, norm_act, rollout_fusable
 
-__all__ = ["MLP", "Encoder", "Decoder", "GRUCell", "ChannelNorm", "DeferredLinear", "activation",
-           "conv_sizes", "decoder_size", "init_weights", "LN_EPS"]
+__all__ = ["MLP", "Encoder", "Decoder", "GRUCell", "ChannelNorm", "DeferredLinear", "Linear",
+           "activation", "conv_sizes", "decoder_size", "init_weights", "LN_EPS"]
 
 LN_EPS = 1e-3  # Keras LayerNormalization's default epsilon (DreamerV2)
 
@@ -86,6 +86,54 @@ class LayerNorm(nn.LayerNorm):
         return super().forward(x)
 
 
+WIDE_INPUT = 1536  # linear layers with at least this many inputs take _LinearFn (bf16 CPU)
+
+
+class Linear(nn.Linear):
+    """:class:`torch.nn.Linear` (same function, parameters and state dict) whose weight
+    gradient under CPU bf16 autocast, for wide inputs, multiplies a transposed copy of the
+    output gradient.
+
+    Autograd computes ``dW = g^T x`` with ``g^T`` a transposed view, and oneDNN's bf16
+    product over such a view runs at half speed: for the actor's first layer at paper size
+    (10,570 x 400 gradient, 2070 inputs) 20.6 ms against 14.4 ms for
+    :func:`mtd.model.fused.transposed` (2 ms) and a plain product; for 800 x 1536 x 2048 (the
+    decoder's first layer) 4.8 against 2.9 ms. At 1024 inputs or fewer it does not pay
+    (:data:`WIDE_INPUT`), nor in float32 (MKL takes the view at full speed; docs/model.md)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if (self.in_features >= WIDE_INPUT and x.device.type == "cpu"
+                and torch.is_grad_enabled() and self.weight.requires_grad
+                and torch.is_autocast_enabled("cpu")
+                and torch.get_autocast_dtype("cpu") == torch.bfloat16
+                and fused.numba_available() and not torch.compiler.is_compiling()):
+            x, weight, bias = _autocast_inputs(x, self.weight, self.bias)
+            return _LinearFn.apply(x, weight, bias)
+        return super().forward(x)
+
+
+class _LinearFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, weight, bias):
+        ctx.save_for_backward(x, weight)
+        ctx.has_bias = bias is not None
+        with torch.autocast("cpu", enabled=False):
+            return F.linear(x, weight, bias)
+
+    @staticmethod
+    def backward(ctx, g):
+        x, weight = ctx.saved_tensors
+        g2 = g.reshape(-1, g.shape[-1]).to(weight.dtype)
+        gx = gw = gb = None
+        if ctx.needs_input_grad[0]:
+            gx = (g2 @ weight).view(x.shape)
+        if ctx.needs_input_grad[1]:
+            gw = fused.transposed(g2) @ x.reshape(-1, x.shape[-1])
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            gb = g2.sum(0)
+        return gx, gw, gb
+
+
 def norm_layer(kind: str, size: int) -> nn.Module:
     return LayerNorm(size, eps=LN_EPS) if kind == "layer" else nn.Identity()
 
@@ -98,7 +146,7 @@ class MLP(nn.Module):
         super().__init__()
         body: list[nn.Module] = []
         for i in range(layers):
-            body += [nn.Linear(inp if i == 0 else units, units), norm_layer(norm, units),
+            body += [Linear(inp if i == 0 else units, units), norm_layer(norm, units),
                      activation(act)]
         self.body = nn.Sequential(*body)
         self.out = nn.Linear(units if layers else inp, out)
@@ -354,9 +402,10 @@ def _window_backward(g: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, str
     gx = gw = None
     if need_x:
         gx = (windows @ wm.t()).view(N, H, W, Ci).permute(0, 3, 1, 2)
-    if need_w:
+    if need_w:  # x^T as a copy for a bf16 product (Linear's docstring): 19.0 -> 15.2 ms
         xl = x.permute(0, 2, 3, 1).reshape(N * H * W, Ci)
-        gw = (xl.t() @ windows).view(Ci, kh, kw, Co).permute(0, 3, 1, 2).contiguous()
+        xt = fused.transposed(xl) if xl.dtype == torch.bfloat16 else xl.t()
+        gw = (xt @ windows).view(Ci, kh, kw, Co).permute(0, 3, 1, 2).contiguous()
     return gx, gw
 
 
@@ -403,13 +452,13 @@ class Decoder(nn.Module):
                              f"{decoder_size(kernels)} images, not {h}x{w}; {_KERNEL_HINT}")
         n = len(kernels)
         self.width = depth * 2 ** (n + 1)  # 32 * depth for DreamerV2's four layers
-        self.linear = nn.Linear(inp, self.width)
+        self.linear = Linear(inp, self.width)
         chans = [c if i == n - 1 else depth * 2 ** (n - i - 2) for i in range(n)]
         # The first transposed convolution sees a 1x1 image, so it is a linear map from
         # ``width`` to k*k*channels; computed as one matrix product (much faster than the
         # transposed-convolution kernel), with the output laid out as an NHWC image.
         self.k0, self.c0 = kernels[0], chans[0]
-        self.first = nn.Linear(self.width, self.k0 * self.k0 * self.c0)
+        self.first = Linear(self.width, self.k0 * self.k0 * self.c0)
         layers: list[nn.Module] = []
         if n > 1:
             layers += self._post(chans[0], act, norm)

@@ -26,7 +26,7 @@ from torch import nn
 
 from mtd.model import observe_loop
 from mtd.model.fused import norm_act, rollout_fusable, sample_onehot_bf16
-from mtd.model.nets import DeferredLinear, GRUCell, activation, norm_layer
+from mtd.model.nets import DeferredLinear, GRUCell, Linear, activation, norm_layer
 
 __all__ = ["RSSM", "uniform", "sample_index", "sample_onehot"]
 
@@ -86,7 +86,7 @@ class RSSM(nn.Module):
             self.prior_out = nn.Linear(hidden, zdim)
         # posterior q(z | h, embed, tau): Linear([h, embed, tau]) split by input
         self.post_h = nn.Linear(deter, hidden, bias=False)
-        self.post_embed = nn.Linear(embed, hidden)
+        self.post_embed = Linear(embed, hidden)  # wide input: see nets.Linear
         self.post_task = nn.Linear(num_tasks, hidden, bias=False)
         self.post_norm = norm_layer(norm, hidden)
         self.post_out = nn.Linear(hidden, zdim)

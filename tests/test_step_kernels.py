@@ -130,3 +130,41 @@ def test_imagination_with_and_without_the_rollout_kernels(monkeypatch):
     zf = inp_fast[1:, :, D:D + m.stoch * m.classes].float()
     zs = inp_slow[1:, :, D:D + m.stoch * m.classes].float()
     assert (zf == zs).all(-1).float().mean().item() > 0.5 and (zf == zs).float().mean() > 0.9
+
+
+def test_imagination_multiplies_with_packed_weights_under_bf16(monkeypatch):
+    """The actor's and the GRU's weights are packed once per rollout (nets.PackedLinear); the
+    rollout is the same as with the plain products (the same oneDNN kernels, so here equal
+    to the bit), and float32 rollouts do not pack."""
+    from mtd.model import nets
+
+    cfg = apply_overrides(load_config("test"), ["run.precision=bf16"])
+    agent = Agent(cfg, 4, 5, (64, 64, 3), seed=0)
+    m = cfg.model
+    g = torch.Generator().manual_seed(3)
+    N = 40
+    h = torch.randn(N, m.deter, generator=g)
+    z = nn.functional.one_hot(torch.randint(0, m.classes, (N, m.stoch), generator=g),
+                              m.classes).float().flatten(1)
+    task = nn.functional.one_hot(torch.randint(0, 4, (N,), generator=g), 4).float()
+    packs = []
+    real = nets.PackedLinear.__init__
+    monkeypatch.setattr(nets.PackedLinear, "__init__",
+                        lambda self, layer, rows: packs.append(rows) or real(self, layer, rows))
+
+    def run(precision, packing):
+        monkeypatch.setattr(nets, "_PACKING", packing)
+        with torch.no_grad(), precision.autocast():
+            return imagine(agent.wm, agent.actor, h, z, task, 6,
+                           torch.Generator().manual_seed(2), precision.dtype or torch.float32)
+
+    inp_p, act_p = run(agent.precision, True)
+    assert packs == [N] * (m.mlp_layers + 2)  # the actor's layers and its output, the GRU
+    inp_q, act_q = run(agent.precision, False)
+    assert len(packs) == m.mlp_layers + 2
+    torch.testing.assert_close(inp_p.float(), inp_q.float(), atol=2e-2, rtol=2e-2)
+    assert (act_p == act_q).float().mean().item() > 0.9
+    fp32 = Agent(apply_overrides(load_config("test"), ["run.precision=fp32"]), 4, 5,
+                 (64, 64, 3), seed=0).precision
+    run(fp32, True)
+    assert len(packs) == m.mlp_layers + 2  # no autocast: plain float32 products

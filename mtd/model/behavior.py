@@ -24,6 +24,7 @@ from torch.profiler import record_function
 
 from mtd.config import Config
 from mtd.model import losses as L
+from mtd.model.nets import MLP, PackedLinear, packable
 from mtd.model.rssm import sample_index, uniform
 from mtd.model.worldmodel import WorldModel
 
@@ -49,11 +50,14 @@ def imagine(wm: WorldModel, actor: nn.Module, h: torch.Tensor, z: torch.Tensor,
     inp[:, :, D + Z:] = task
     inp[0, :, :D], inp[0, :, D:D + Z] = h, z
     noise = uniform((horizon, N, rssm.stoch + 1), generator, h.device)
+    policy, loop = actor, None
+    if packable(inp) and isinstance(actor, MLP):  # weights packed once for all steps
+        policy, loop = actor.packed(N), {"gru": PackedLinear(rssm.gru.linear, N)}
     actions = []
     for t in range(horizon):
-        a = sample_index(actor(inp[t]), noise[t, :, -1])
+        a = sample_index(policy(inp[t]), noise[t, :, -1])
         # the action input in the compute dtype, so that LayerNorm + ELU sees one dtype
-        h = rssm.transition(h, z, rssm.action_input(a).to(dtype))
+        h = rssm.transition(h, z, rssm.action_input(a).to(dtype), loop)
         z = rssm.sample(rssm.prior_logits(h), noise[t, :, :-1], compact=True)
         inp[t + 1, :, :D], inp[t + 1, :, D:D + Z] = h, z
         actions.append(a)

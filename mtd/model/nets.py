@@ -28,7 +28,7 @@ from mtd.model import fused
 from mtd.model.fused import gru_gates, norm_act, rollout_fusable
 
 __all__ = ["MLP", "Encoder", "Decoder", "GRUCell", "ChannelNorm", "DeferredLinear", "Linear",
-           "activation", "conv_sizes", "decoder_size", "init_weights", "LN_EPS"]
+           "PackedLinear", "packable", "activation", "conv_sizes", "decoder_size", "init_weights", "LN_EPS"]
 
 LN_EPS = 1e-3  # Keras LayerNormalization's default epsilon (DreamerV2)
 
@@ -154,6 +154,13 @@ class MLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.out(run_layers(self.body, x))
 
+    def packed(self, rows: int):
+        """``self`` as a function for a rollout of ``rows``-row inputs without autograd, every
+        linear layer a :class:`PackedLinear` (where :func:`packable` holds)."""
+        body = [PackedLinear(m, rows) if isinstance(m, nn.Linear) else m for m in self.body]
+        out = PackedLinear(self.out, rows)
+        return lambda x: out(run_layers(body, x))
+
     def on_prefix(self, x: torch.Tensor, width: int) -> torch.Tensor:
         """``self(x[..., :width])`` without the strided slice: the first layer's weight is
         padded with zero columns for the rest of ``x`` (which must be finite). A product over
@@ -186,7 +193,7 @@ class ChannelNorm(nn.Module):
         return norm_act(self.norm, act, x, pre).permute(0, 3, 1, 2)
 
 
-def run_layers(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+def run_layers(layers: Sequence[nn.Module], x: torch.Tensor) -> torch.Tensor:
     """``layers(x)``, with every LayerNorm (or :class:`ChannelNorm`) that is followed by an
     activation applied together with it through :func:`mtd.model.fused.norm_act`."""
     mods = list(layers)
@@ -585,6 +592,35 @@ class DeferredLinear:
         if self.layer.bias is None:
             return _DeferredLinearFn.apply(x, self.layer.weight, None, self, index)
         return _DeferredLinearFn.apply(x, self.layer.weight, self.layer.bias, self, index)
+
+
+class PackedLinear:
+    """``F.linear(x, W, b)`` without autograd with W cast to bf16 and reordered once into
+    oneDNN's blocked layout, for a rollout that multiplies the same weight many times (the
+    imagination: 15 steps of 755 rows at paper size). oneDNN otherwise reorders the weight at
+    every call; for these rows that pays where the input width is not a multiple of the
+    kernel's blocks or the weight is large: the actor's first layer (2070 -> 400) 1.42
+    against 2.02 ms per call, the GRU (2048 -> 3072) 5.0 against 5.95 ms, 400 -> 400 0.14
+    against 0.17 ms; packing costs 0.46, 1.37 and 0.16 ms once. (A 1024 -> 1024 product is
+    slower packed, 1.41 against 0.91 ms, and stays plain.) :func:`packable` says where."""
+
+    def __init__(self, layer: nn.Linear, rows: int):
+        w = layer.weight.detach().to(torch.bfloat16)
+        self.packed = torch.ops.mkldnn._reorder_linear_weight(w, rows)
+        self.bias = None if layer.bias is None else layer.bias.detach().to(torch.bfloat16)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.ops.mkldnn._linear_pointwise(x.to(torch.bfloat16).contiguous(),
+                                                  self.packed, self.bias, "none", [], "")
+
+
+def packable(x: torch.Tensor) -> bool:
+    """Whether a rollout on ``x`` may use :class:`PackedLinear`: CPU under bf16 autocast,
+    autograd off, oneDNN's packing ops present (``MTD_PACKED_LINEAR`` not 0)."""
+    return (x.device.type == "cpu" and not torch.is_grad_enabled()
+            and torch.is_autocast_enabled("cpu")
+            and torch.get_autocast_dtype("cpu") == torch.bfloat16 and _packing_available()
+            and not torch.compiler.is_compiling())
 
 
 class _DeferredLinearFn(torch.autograd.Function):

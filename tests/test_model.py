@@ -370,3 +370,37 @@ def test_wide_linear_under_bf16_takes_the_transposed_copy_and_matches_nn_linear(
     with torch.autocast("cpu", dtype=torch.bfloat16):
         small(torch.randn(5, 64)).float().sum().backward()
     assert calls == [] and small.weight.grad is not None
+
+
+def _fault_rounds(setup: str) -> list[int]:
+    """Minor page faults of 6 rounds of allocating, touching and freeing 64 MiB, in a fresh
+    interpreter after ``setup``."""
+    import subprocess
+    import sys
+
+    code = (
+        "import ctypes, resource, torch\n" + setup +
+        "def faults():\n"
+        "    r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+        "    x = torch.empty(64 << 20, dtype=torch.uint8)\n"
+        "    x.fill_(1)\n"
+        "    del x\n"
+        "    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0\n"
+        "print(*[faults() for _ in range(6)])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True)
+    return [int(v) for v in out.stdout.split()]
+
+
+def test_keep_freed_memory_reuses_freed_blocks_without_page_faults():
+    """After keep_freed_memory a freed 64 MiB block is reused from the heap: once the heap
+    has it (the first rounds map it), allocating and touching it again costs no page faults.
+    The setting before the 2026-12-13 fix (a trim threshold of 1 << 34, which ctypes masks
+    to 0: trim at every free) faults every round."""
+    rounds = _fault_rounds("from mtd.model.precision import keep_freed_memory\n"
+                           "assert keep_freed_memory()\n")
+    assert rounds[0] > 10_000 and sum(rounds[2:]) < 2000, rounds
+    old = _fault_rounds("libc = ctypes.CDLL('libc.so.6')\n"
+                        "libc.mallopt(-3, 1 << 30)\n"
+                        "libc.mallopt(-1, 1 << 34)\n")
+    assert min(old[2:]) > 10_000, old

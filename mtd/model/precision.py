@@ -37,9 +37,13 @@ def keep_freed_memory() -> bool:
     PyTorch's CPU allocator does not cache: every activation above glibc's mmap threshold is
     a fresh mmap, and its first touch page-faults 4 KiB at a time; a paper-size update
     allocated ~1.2 GB that way (~300k minor faults per update). With the mmap threshold at
-    1 GiB and no trimming, freed blocks stay in the heap and are reused (~25k faults). The
-    price: the process keeps its peak heap resident. Returns whether the call took effect
-    (False off glibc).
+    1 GiB and trimming off, freed blocks stay in the heap and are reused: a few faults per
+    update once the heap has reached its peak. The price: the process keeps its peak heap
+    resident. Returns whether the call took effect (False off glibc).
+
+    (``mallopt`` takes a C int: until 2026-12-13 the trim threshold passed here was
+    ``1 << 34``, which ctypes masks to 0, i.e. trim at every free, and updates still
+    page-faulted 35k-300k times each; -1 is glibc's "never trim".)
     """
     try:
         import ctypes
@@ -47,7 +51,7 @@ def keep_freed_memory() -> bool:
         libc = ctypes.CDLL("libc.so.6")
         m_trim_threshold, m_mmap_threshold = -1, -3
         ok = libc.mallopt(m_mmap_threshold, 1 << 30) == 1
-        ok = libc.mallopt(m_trim_threshold, 1 << 34) == 1 and ok
+        ok = libc.mallopt(m_trim_threshold, -1) == 1 and ok  # -1: never trim
         return ok
     except (OSError, AttributeError):
         return False

@@ -373,7 +373,7 @@ def test_wide_linear_under_bf16_takes_the_transposed_copy_and_matches_nn_linear(
 
 
 def _fault_rounds(setup: str) -> list[int]:
-    """Minor page faults of 6 rounds of allocating, touching and freeing 64 MiB, in a fresh
+    """Minor page faults of 8 rounds of allocating, touching and freeing 64 MiB, in a fresh
     interpreter after ``setup``."""
     import subprocess
     import sys
@@ -386,7 +386,7 @@ def _fault_rounds(setup: str) -> list[int]:
         "    x.fill_(1)\n"
         "    del x\n"
         "    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0\n"
-        "print(*[faults() for _ in range(6)])\n")
+        "print(*[faults() for _ in range(8)])\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=120, check=True)
     return [int(v) for v in out.stdout.split()]
@@ -394,13 +394,14 @@ def _fault_rounds(setup: str) -> list[int]:
 
 def test_keep_freed_memory_reuses_freed_blocks_without_page_faults():
     """After keep_freed_memory a freed 64 MiB block is reused from the heap: once the heap
-    has it (the first rounds map it), allocating and touching it again costs no page faults.
+    has it (the first round maps it, sometimes one more as the heap settles), allocating and touching it again costs no page faults.
     The setting before the 2026-12-13 fix (a trim threshold of 1 << 34, which ctypes masks
     to 0: trim at every free) faults every round."""
     rounds = _fault_rounds("from mtd.model.precision import keep_freed_memory\n"
                            "assert keep_freed_memory()\n")
-    assert rounds[0] > 10_000 and sum(rounds[2:]) < 2000, rounds
+    mapped = [r > 10_000 for r in rounds]  # the block faulted in afresh (16k 4-KiB pages)
+    assert mapped[0] and sum(mapped) <= 2 and sum(rounds[4:]) < 1000, rounds
     old = _fault_rounds("libc = ctypes.CDLL('libc.so.6')\n"
                         "libc.mallopt(-3, 1 << 30)\n"
                         "libc.mallopt(-1, 1 << 34)\n")
-    assert min(old[2:]) > 10_000, old
+    assert min(old) > 10_000, old

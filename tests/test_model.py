@@ -405,3 +405,33 @@ def test_keep_freed_memory_reuses_freed_blocks_without_page_faults():
                         "libc.mallopt(-3, 1 << 30)\n"
                         "libc.mallopt(-1, 1 << 34)\n")
     assert min(old) > 10_000, old
+
+
+def test_small_output_conv_weight_gradient_from_windows_matches_nn_conv2d():
+    from mtd.model import nets
+
+    torch.manual_seed(0)
+    conv = nets.Conv2d(24, 40, 4, stride=2)
+    ref = torch.nn.Conv2d(24, 40, 4, stride=2)
+    ref.load_state_dict(conv.state_dict())
+    nets.set_conv_memory_format(torch.channels_last, conv, ref)
+    for size, custom in ((14, True), (15, True), (31, False)):  # 6x6, 6x6, 14x14 outputs
+        x = torch.randn(10, 24, size, size).contiguous(memory_format=torch.channels_last)
+        x.requires_grad_(True)
+        out = []
+        for mod in (conv, ref):
+            mod.zero_grad()
+            x.grad = None
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                y = mod(x)
+            y.float().backward(torch.ones_like(y, dtype=torch.float32) * torch.linspace(
+                -1, 1, y.shape[1])[None, :, None, None])
+            out.append((y.detach().float(), x.grad.clone(), mod.weight.grad.clone(),
+                        mod.bias.grad.clone(), type(y.grad_fn).__name__))
+        assert ("Conv2dFn" in out[0][4]) == custom
+        for a, b in zip(out[0][:4], out[1][:4]):
+            assert a.dtype == b.dtype and a.shape == b.shape
+            torch.testing.assert_close(a, b, atol=0.05, rtol=0.02)
+    # float32: the stock module's path
+    x = torch.randn(3, 24, 14, 14, requires_grad=True)
+    assert "Conv2dFn" not in type(conv(x).grad_fn).__name__

@@ -45,7 +45,7 @@ def set_conv_memory_format(fmt: torch.memory_format, *modules: nn.Module) -> Non
     which a channels_last weight would turn into a copy per call."""
     for mod in modules:
         for m in mod.modules():
-            if type(m) in (nn.Conv2d, nn.ConvTranspose2d, ConvTranspose2d):
+            if type(m) in (nn.Conv2d, Conv2d, nn.ConvTranspose2d, ConvTranspose2d):
                 m.weight.data = m.weight.data.contiguous(memory_format=fmt)
 
 
@@ -331,6 +331,74 @@ class _PatchConvFn(torch.autograd.Function):
         return gx, gw, gb, None
 
 
+WINDOW_OUT_PIXELS = 36  # convolutions with at most this many output pixels take _Conv2dFn
+
+
+class Conv2d(nn.Conv2d):
+    """:class:`torch.nn.Conv2d` (same function, parameters and state dict) whose weight
+    gradient under CPU bf16 autocast, for small outputs, is one matrix product over the
+    input's windows.
+
+    Output pixel (i, j) of a valid convolution saw the k x k window of the input at
+    (s i, s j), so with those windows as one (N OH OW, k k C_in) matrix (a numba gather,
+    :func:`mtd.model.fused.windows`) ``dW = g^T @ windows`` (``g^T`` as a transposed copy, see
+    :class:`Linear`). For the paper encoder's third layer (96 -> 192, 14x14 -> 6x6, 800
+    images) 23-27 ms against oneDNN's 41-43 ms; on its larger outputs oneDNN is faster
+    (31x31 -> 14x14: 62 against 28 ms), and in float32 it is even (78 ms both), hence
+    :data:`WINDOW_OUT_PIXELS` and bf16 only. The input gradient stays oneDNN's, asked
+    without the bias gradient (for that layer 22 ms, against 63 ms with it), and the bias
+    gradient is a float32 sum over the output gradient (~2 ms)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if _conv_window_grad_applies(self, x):
+            x, weight, bias = _autocast_inputs(x, self.weight, self.bias)
+            return _Conv2dFn.apply(x, weight, bias, self)
+        return super().forward(x)
+
+
+def _conv_window_grad_applies(mod: nn.Conv2d, x: torch.Tensor) -> bool:
+    if not (x.device.type == "cpu" and x.dim() == 4 and torch.is_grad_enabled()
+            and mod.weight.requires_grad and torch.is_autocast_enabled("cpu")
+            and torch.get_autocast_dtype("cpu") == torch.bfloat16
+            and mod.padding_mode == "zeros" and tuple(mod.padding) == (0, 0)
+            and tuple(mod.dilation) == (1, 1) and mod.groups == 1
+            and fused.numba_available() and not torch.compiler.is_compiling()):
+        return False
+    (kh, kw), (sh, sw) = mod.kernel_size, mod.stride
+    oh, ow = (x.shape[2] - kh) // sh + 1, (x.shape[3] - kw) // sw + 1
+    return 0 < oh * ow <= WINDOW_OUT_PIXELS
+
+
+class _Conv2dFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, weight, bias, mod: Conv2d):
+        ctx.save_for_backward(x, weight)
+        ctx.mod, ctx.has_bias = mod, bias is not None
+        with torch.autocast("cpu", enabled=False):
+            return F.conv2d(x, weight, bias, mod.stride)
+
+    @staticmethod
+    def backward(ctx, g):
+        x, weight = ctx.saved_tensors
+        mod: Conv2d = ctx.mod
+        need_x, need_w, need_b = ctx.needs_input_grad[:3]
+        gx = gw = gb = None
+        if need_x:  # without the bias: oneDNN takes 63 ms for dx + db, 22 ms for dx alone
+            gx = torch.ops.aten.convolution_backward(
+                g, x, weight, None, list(mod.stride), [0, 0], [1, 1], False, [0, 0], 1,
+                [True, False, False])[0]
+        N, Co, OH, OW = g.shape
+        g2 = g.permute(0, 2, 3, 1).reshape(N * OH * OW, Co)  # free for channels_last g
+        if need_w:
+            _, Ci, kh, kw = weight.shape
+            windows = fused.windows(x.permute(0, 2, 3, 1), (OH, OW), (kh, kw), tuple(mod.stride))
+            gw = (fused.transposed(g2) @ windows.view(N * OH * OW, kh * kw * Ci))
+            gw = gw.view(Co, kh, kw, Ci).permute(0, 3, 1, 2)  # channels_last, as the weight
+        if need_b and ctx.has_bias:
+            gb = g2.sum(0, dtype=torch.float32).to(g.dtype)
+        return gx, gw, gb, None
+
+
 class ConvTranspose2d(nn.ConvTranspose2d):
     """:class:`torch.nn.ConvTranspose2d` (same function, parameters and state dict) whose
     backward on CPU takes the bias gradient as a plain sum over the output gradient.
@@ -435,7 +503,7 @@ class Encoder(nn.Module):
         for i, k in enumerate(kernels):
             ch = depth * 2 ** i
             tiny = sizes_h[i] * sizes_w[i] <= 4  # DreamerV2's last layer: 2x2 outputs
-            layers.append((PatchConv2d if tiny else nn.Conv2d)(inp, ch, k, stride=2))
+            layers.append((PatchConv2d if tiny else Conv2d)(inp, ch, k, stride=2))
             if norm == "layer":
                 layers.append(ChannelNorm(ch))
             layers.append(activation(act))

@@ -91,16 +91,21 @@ def test_sampler_matches_inverse_cdf_sampling():
             fused.sample_onehot_bf16(logits, u[:, :3])
 
 
-def test_imagination_with_and_without_the_rollout_kernels(monkeypatch):
+def _rollout_start(seed: int, N: int = 40):
+    """A bf16 test-preset agent and N random start states (h, z) with task labels."""
     cfg = apply_overrides(load_config("test"), ["run.precision=bf16"])
     agent = Agent(cfg, 4, 5, (64, 64, 3), seed=0)
     m = cfg.model
-    g = torch.Generator().manual_seed(1)
-    N = 40
+    g = torch.Generator().manual_seed(seed)
     h = torch.randn(N, m.deter, generator=g)
     z = nn.functional.one_hot(torch.randint(0, m.classes, (N, m.stoch), generator=g),
                               m.classes).float().flatten(1)
     task = nn.functional.one_hot(torch.randint(0, 4, (N,), generator=g), 4).float()
+    return agent, m, N, h, z, task
+
+
+def test_imagination_with_and_without_the_rollout_kernels(monkeypatch):
+    agent, m, N, h, z, task = _rollout_start(1)
 
     def run():
         with agent.precision.autocast():
@@ -138,15 +143,7 @@ def test_imagination_multiplies_with_packed_weights_under_bf16(monkeypatch):
     to the bit), and float32 rollouts do not pack."""
     from mtd.model import nets
 
-    cfg = apply_overrides(load_config("test"), ["run.precision=bf16"])
-    agent = Agent(cfg, 4, 5, (64, 64, 3), seed=0)
-    m = cfg.model
-    g = torch.Generator().manual_seed(3)
-    N = 40
-    h = torch.randn(N, m.deter, generator=g)
-    z = nn.functional.one_hot(torch.randint(0, m.classes, (N, m.stoch), generator=g),
-                              m.classes).float().flatten(1)
-    task = nn.functional.one_hot(torch.randint(0, 4, (N,), generator=g), 4).float()
+    agent, m, N, h, z, task = _rollout_start(3)
     packs = []
     real = nets.PackedLinear.__init__
     monkeypatch.setattr(nets.PackedLinear, "__init__",

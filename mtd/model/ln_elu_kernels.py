@@ -60,9 +60,17 @@ def load_row_stats(x, r, xb, xf, eps):
     """Loads row ``r`` of the bf16 bits ``x`` into ``xb`` (as float32, view ``xf``) and returns
     its LayerNorm mean and inverse standard deviation (two passes, float32)."""
     C = x.shape[1]
-    s = f32(0.0)
     for c in range(C):
         xb[c] = u32(x[r, c]) << u32(16)
+    return row_stats(xf, C, eps)
+
+
+@njit(inline="always", fastmath=FAST)
+def row_stats(xf, C, eps):
+    """LayerNorm mean and inverse standard deviation of the float32 row ``xf[:C]`` (two
+    passes)."""
+    s = f32(0.0)
+    for c in range(C):
         s += xf[c]
     m = s / f32(C)
     v = f32(0.0)
@@ -83,17 +91,10 @@ def forward(x, pre, gamma, beta, eps, y, mean, rstd):
         ob = np.empty(C, f32)
         ou = ob.view(u32)
         for r in range(b * BLOCK, min(rows, (b + 1) * BLOCK)):
-            s = f32(0.0)
             for c in range(C):
                 xb[c] = u32(x[r, c]) << u32(16)
                 xf[c] += pre[c]
-                s += xf[c]
-            m = s / f32(C)
-            v = f32(0.0)
-            for c in range(C):
-                d = xf[c] - m
-                v += d * d
-            rs = f32(1.0) / np.sqrt(v / f32(C) + eps)
+            m, rs = row_stats(xf, C, eps)
             mean[r] = m
             rstd[r] = rs
             for c in range(C):
@@ -102,6 +103,30 @@ def forward(x, pre, gamma, beta, eps, y, mean, rstd):
                 e = sf[c] * qb[c] + (sf[c] - f32(1.0))
                 ob[c] = e if t <= f32(0.0) else t  # ELU; NaN stays NaN
                 y[r, c] = to_bf16(ou[c])
+
+
+@njit(inline="always", fastmath=FAST)
+def ln_elu_grad_row(g, xh, gamma, beta, rs, du, dgamma, dbeta, qb, sb, sf):
+    """One row of the backward of ``ELU(LayerNorm(u))``: from the output gradient ``g`` and
+    the normalised input ``xh = (u - mean) rstd`` (float32 rows of C), the input gradient
+    into ``du``; the row's parameter gradients added into ``dgamma``, ``dbeta``."""
+    C = xh.shape[0]
+    for c in range(C):
+        exp_parts(xh[c] * gamma[c] + beta[c], qb, sb, c)
+    s1 = f32(0.0)
+    s2 = f32(0.0)
+    for c in range(C):
+        y = xh[c] * gamma[c] + beta[c]
+        gy = g[c] if y > f32(0.0) else g[c] * (sf[c] * qb[c] + sf[c])  # dELU/dy
+        dbeta[c] += gy
+        dgamma[c] += gy * xh[c]
+        gg = gy * gamma[c]
+        du[c] = gg
+        s1 += gg
+        s2 += gg * xh[c]
+    a, b = s1 / f32(C), s2 / f32(C)
+    for c in range(C):
+        du[c] = rs * (du[c] - a - xh[c] * b)
 
 
 @njit(parallel=True, fastmath=FAST, cache=True, nogil=True)
@@ -115,7 +140,6 @@ def backward(x, pre, dy, gamma, beta, mean, rstd, dx, dgamma, dbeta, dpre):
         gb = np.empty(C, u32)
         gf = gb.view(f32)
         xh = np.empty(C, f32)
-        tb = np.empty(C, f32)
         ob = np.empty(C, f32)
         ou = ob.view(u32)
         dg = np.zeros(C, f32)
@@ -127,22 +151,8 @@ def backward(x, pre, dy, gamma, beta, mean, rstd, dx, dgamma, dbeta, dpre):
                 xb[c] = u32(x[r, c]) << u32(16)
                 gb[c] = u32(dy[r, c]) << u32(16)
                 xh[c] = (xf[c] + pre[c] - m) * rs
-                t = xh[c] * gamma[c] + beta[c]
-                tb[c] = t
-                exp_parts(t, qb, sb, c)
-            s1 = f32(0.0)
-            s2 = f32(0.0)
+            ln_elu_grad_row(gf, xh, gamma, beta, rs, ob, dg, db, qb, sb, sf)
             for c in range(C):
-                g = gf[c] if tb[c] > f32(0.0) else gf[c] * (sf[c] * qb[c] + sf[c])  # dELU/dt
-                db[c] += g
-                dg[c] += g * xh[c]
-                gg = g * gamma[c]
-                ob[c] = gg
-                s1 += gg
-                s2 += gg * xh[c]
-            a, bb = s1 / f32(C), s2 / f32(C)
-            for c in range(C):
-                ob[c] = rs * (ob[c] - a - xh[c] * bb)
                 dp[c] += ob[c]
                 dx[r, c] = to_bf16(ou[c])
         dgamma[b, :] = dg

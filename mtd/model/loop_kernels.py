@@ -19,7 +19,8 @@ import numpy as np
 from numba import njit, prange, types
 from numba.extending import overload
 
-from mtd.model.ln_elu_kernels import FAST, exp_parts, to_bf16
+from mtd.model.ln_elu_kernels import FAST, exp_parts, ln_elu_grad_row, row_stats, to_bf16
+from mtd.model.step_kernels import gates
 
 f32 = np.float32
 
@@ -67,24 +68,14 @@ def _store(src, dst):
 
 
 @njit(inline="always", fastmath=FAST)
-def _stats(u, n, eps):
-    """Mean and inverse standard deviation of ``u[:n]`` (two passes)."""
-    s = f32(0.0)
-    for c in range(n):
-        s += u[c]
-    m = s / f32(n)
-    v = f32(0.0)
-    for c in range(n):
-        d = u[c] - m
-        v += d * d
-    return m, f32(1.0) / np.sqrt(v / f32(n) + eps)
-
-
-@njit(inline="always", fastmath=FAST)
-def _ln_elu_row(u, gamma, beta, eps, out, qb, sb, sf):
-    """``out = ELU(LayerNorm(u))`` of one row; returns its (mean, rstd)."""
+def _add_ln_elu_row(p, add, u, gamma, beta, eps, out, qb, sb, sf):
+    """``u = p + add`` (the product's row, in its dtype, and a float32 row), then
+    ``out = ELU(LayerNorm(u))``; returns u's (mean, rstd)."""
     n = u.shape[0]
-    m, rs = _stats(u, n, eps)
+    load(p, u)
+    for c in range(n):
+        u[c] += add[c]
+    m, rs = row_stats(u, n, eps)
     for c in range(n):
         y = (u[c] - m) * rs * gamma[c] + beta[c]
         exp_parts(y, qb, sb, c)
@@ -97,24 +88,11 @@ def _ln_elu_row(u, gamma, beta, eps, out, qb, sb, sf):
 def _ln_elu_back_row(g, u, m, rs, gamma, beta, du, pg, pb, xh, qb, sb, sf):
     """Input gradient ``du`` of ``ELU(LayerNorm(u))`` for the output gradient ``g`` of one
     row; the row's parameter gradients into ``pg``, ``pb``."""
-    n = u.shape[0]
-    for c in range(n):
+    for c in range(u.shape[0]):
         xh[c] = (u[c] - m) * rs
-        exp_parts(xh[c] * gamma[c] + beta[c], qb, sb, c)
-    s1 = f32(0.0)
-    s2 = f32(0.0)
-    for c in range(n):
-        y = xh[c] * gamma[c] + beta[c]
-        gy = g[c] if y > f32(0.0) else g[c] * (sf[c] * qb[c] + sf[c])
-        pb[c] = gy
-        pg[c] = gy * xh[c]
-        gg = gy * gamma[c]
-        du[c] = gg
-        s1 += gg
-        s2 += gg * xh[c]
-    a, b = s1 / f32(n), s2 / f32(n)
-    for c in range(n):
-        du[c] = rs * (du[c] - a - xh[c] * b)
+        pg[c] = f32(0.0)
+        pb[c] = f32(0.0)
+    ln_elu_grad_row(g, xh, gamma, beta, rs, du, pg, pb, qb, sb, sf)
 
 
 @njit(inline="always", fastmath=FAST)
@@ -144,11 +122,7 @@ def transition_in(p, a, t, gamma, beta, eps, u_save, mean, rstd, hs, keep, cat):
     for r in prange(B):
         qb, sb, sf = _scratch(H)
         x, hp = np.empty(H, f32), np.empty(D, f32)
-        u = u_save[r, t]
-        load(p[r], u)
-        for c in range(H):
-            u[c] += a[r, t, c]
-        m, rs = _ln_elu_row(u, gamma, beta, eps, x, qb, sb, sf)
+        m, rs = _add_ln_elu_row(p[r], a[r, t], u_save[r, t], gamma, beta, eps, x, qb, sb, sf)
         mean[r, t] = m
         rstd[r, t] = rs
         store(x, cat[r, :H])
@@ -176,41 +150,11 @@ def posterior_in(p, post, t, gamma, beta, eps, u_save, mean, rstd, out):
     for r in prange(B):
         qb, sb, sf = _scratch(H)
         x = np.empty(H, f32)
-        u = u_save[r, t]
-        load(p[r], u)
-        for c in range(H):
-            u[c] += post[r, t, c]
-        m, rs = _ln_elu_row(u, gamma, beta, eps, x, qb, sb, sf)
+        m, rs = _add_ln_elu_row(p[r], post[r, t], u_save[r, t], gamma, beta, eps, x, qb, sb,
+                                sf)
         mean[r, t] = m
         rstd[r, t] = rs
         store(x, out[r])
-
-
-@njit(inline="always", fastmath=FAST)
-def _gates(xh, gamma, beta, ub, D, tb, qb, sb, sf):
-    """The GRU gates from a normalised row ``xh`` (3D): ``tb[:D]`` = sigmoid(reset),
-    ``tb[D:2D]`` = candidate pre-activation ``sigmoid(reset) * cand`` -> tanh of it,
-    ``tb[2D:]`` = sigmoid(update + ub)."""
-    C = 3 * D
-    for c in range(C):
-        y = xh[c] * gamma[c] + beta[c]
-        y = y + ub if c >= 2 * D else y
-        tb[c] = y
-        exp_parts(-abs(y), qb, sb, c)  # exp(-|y|) = s q + s
-    for c in range(C):
-        y = tb[c]
-        e = sf[c] * qb[c] + sf[c]
-        sg = (f32(1.0) if y >= f32(0.0) else e) / (f32(1.0) + e)
-        tb[c] = y if (c >= D and c < 2 * D) else sg  # the candidate stays raw here
-    for c in range(D):
-        x = tb[c] * tb[D + c]
-        exp_parts(f32(-2.0) * abs(x), qb, sb, c)
-    for c in range(D):
-        x = tb[c] * tb[D + c]
-        em = sf[c] * qb[c] + (sf[c] - f32(1.0))  # expm1(-2|x|), in (-1, 0]
-        th = -em / (em + f32(2.0))
-        th = th if x >= f32(0.0) else -th
-        tb[D + c] = x if x != x else th  # NaN stays NaN
 
 
 @njit(parallel=True, fastmath=FAST, cache=True, nogil=True)
@@ -225,11 +169,11 @@ def gru(parts, t, gamma, beta, eps, ub, hs, keep, xh_save, rstd, h_out):
         tb, hp = np.empty(C, f32), np.empty(D, f32)
         xh = xh_save[r, t]
         load(parts[r], xh)
-        m, rs = _stats(xh, C, eps)
+        m, rs = row_stats(xh, C, eps)
         rstd[r, t] = rs
         for c in range(C):
             xh[c] = (xh[c] - m) * rs
-        _gates(xh, gamma, beta, ub, D, tb, qb, sb, sf)
+        gates(xh, gamma, beta, ub, D, tb, qb, sb, sf)
         _h_prev(hs, keep, r, t, hp)
         h = hs[r, t]
         for c in range(D):
@@ -344,7 +288,7 @@ def gru_back(gh_out, gh_prod, gh_next, xh_save, rstd, t, gamma, beta, ub, hs, ke
         qb, sb, sf = _scratch(C)
         tb, dy, hp, g = np.empty(C, f32), np.empty(C, f32), np.empty(D, f32), np.empty(D, f32)
         xh = xh_save[r, t]
-        _gates(xh, gamma, beta, ub, D, tb, qb, sb, sf)
+        gates(xh, gamma, beta, ub, D, tb, qb, sb, sf)
         _h_prev(hs, keep, r, t, hp)
         load(gh_prod[r], g)
         for c in range(D):

@@ -369,13 +369,20 @@ def _conv_window_grad_applies(mod: nn.Conv2d, x: torch.Tensor) -> bool:
     return 0 < oh * ow <= WINDOW_OUT_PIXELS
 
 
+def _conv_forward(ctx, x, weight, bias, mod: nn.Module, op) -> torch.Tensor:
+    """The forward of the convolution Functions below: saves what their backward needs and
+    runs ``op(x, weight, bias)`` with autocast off (the inputs come cast)."""
+    ctx.save_for_backward(x, weight)
+    ctx.mod, ctx.has_bias = mod, bias is not None
+    with torch.autocast("cpu", enabled=False):
+        return op(x, weight, bias)
+
+
 class _Conv2dFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, weight, bias, mod: Conv2d):
-        ctx.save_for_backward(x, weight)
-        ctx.mod, ctx.has_bias = mod, bias is not None
-        with torch.autocast("cpu", enabled=False):
-            return F.conv2d(x, weight, bias, mod.stride)
+        return _conv_forward(ctx, x, weight, bias, mod,
+                             lambda x, w, b: F.conv2d(x, w, b, mod.stride))
 
     @staticmethod
     def backward(ctx, g):
@@ -425,11 +432,8 @@ class ConvTranspose2d(nn.ConvTranspose2d):
 class _ConvTransposeFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, weight, bias, mod: ConvTranspose2d):
-        ctx.save_for_backward(x, weight)
-        ctx.mod, ctx.has_bias = mod, bias is not None
-        with torch.autocast("cpu", enabled=False):
-            return F.conv_transpose2d(x, weight, bias, mod.stride, mod.padding,
-                                      mod.output_padding, mod.groups, mod.dilation)
+        return _conv_forward(ctx, x, weight, bias, mod, lambda x, w, b: F.conv_transpose2d(
+            x, w, b, mod.stride, mod.padding, mod.output_padding, mod.groups, mod.dilation))
 
     @staticmethod
     def backward(ctx, g):

@@ -18,6 +18,33 @@ BLOCK = 32  # rows per parallel work item
 f32, u32 = np.float32, np.uint32
 
 
+@njit(inline="always", fastmath=FAST)
+def gates(xh, gamma, beta, ub, D, tb, qb, sb, sf):
+    """DreamerV2's GRU gates from one normalised row ``xh`` (3D,) of the LayerNorm over the
+    gate pre-activations: ``tb[:D]`` = sigmoid(reset), ``tb[D:2D]`` = tanh(sigmoid(reset) *
+    cand), ``tb[2D:]`` = sigmoid(update + ub) (``qb``, ``sb``/``sf``: exp scratch, 3D)."""
+    C = 3 * D
+    for c in range(C):
+        y = xh[c] * gamma[c] + beta[c]
+        y = y + ub if c >= 2 * D else y
+        tb[c] = y
+        exp_parts(-abs(y), qb, sb, c)  # exp(-|y|) = s q + s
+    for c in range(C):
+        y = tb[c]
+        e = sf[c] * qb[c] + sf[c]
+        sg = (f32(1.0) if y >= f32(0.0) else e) / (f32(1.0) + e)
+        tb[c] = y if (c >= D and c < 2 * D) else sg  # the candidate stays raw here
+    for c in range(D):  # candidate: tanh(reset * cand), via expm1(-2 |x|)
+        x = tb[c] * tb[D + c]
+        exp_parts(f32(-2.0) * abs(x), qb, sb, c)
+    for c in range(D):
+        x = tb[c] * tb[D + c]
+        em = sf[c] * qb[c] + (sf[c] - f32(1.0))  # expm1(-2|x|), in (-1, 0]
+        th = -em / (em + f32(2.0))
+        th = th if x >= f32(0.0) else -th
+        tb[D + c] = x if x != x else th  # NaN stays NaN
+
+
 @njit(parallel=True, fastmath=FAST, cache=True, nogil=True)
 def gru_gates(parts, gamma, beta, eps, update_bias, h, out):
     """``out = lerp(h, tanh(sigmoid(r) * c), sigmoid(u + update_bias))`` with
@@ -31,29 +58,11 @@ def gru_gates(parts, gamma, beta, eps, update_bias, h, out):
         for r in range(b * BLOCK, min(rows, (b + 1) * BLOCK)):
             m, rs = load_row_stats(parts, r, xb, xf, eps)
             for c in range(C):
-                t = (xf[c] - m) * rs * gamma[c] + beta[c]
-                t = t + update_bias if c >= 2 * D else t
-                tb[c] = t
-                exp_parts(-abs(t), qb, sb, c)  # e = exp(-|t|) = s q + s
-            for c in range(D):  # reset gate: sigmoid
-                t = tb[c]
-                e = sf[c] * qb[c] + sf[c]
-                tb[c] = (f32(1.0) if t >= f32(0.0) else e) / (f32(1.0) + e)
-            for c in range(2 * D, C):  # update gate: sigmoid
-                t = tb[c]
-                e = sf[c] * qb[c] + sf[c]
-                tb[c] = (f32(1.0) if t >= f32(0.0) else e) / (f32(1.0) + e)
-            for c in range(D):  # candidate: tanh(reset * cand), via expm1(-2 |x|)
-                x = tb[c] * tb[D + c]
-                exp_parts(f32(-2.0) * abs(x), qb, sb, c)
+                xf[c] = (xf[c] - m) * rs
+            gates(xf, gamma, beta, update_bias, D, tb, qb, sb, sf)
             for c in range(D):
-                x = tb[c] * tb[D + c]
-                em = sf[c] * qb[c] + (sf[c] - f32(1.0))  # expm1(-2|x|), in (-1, 0]
-                th = -em / (em + f32(2.0))
-                th = th if x >= f32(0.0) else -th
-                th = x if x != x else th  # NaN stays NaN
                 hv = h[r, c]
-                out[r, c] = hv + tb[2 * D + c] * (th - hv)
+                out[r, c] = hv + tb[2 * D + c] * (tb[D + c] - hv)
 
 
 @njit(parallel=True, fastmath=FAST, cache=True, nogil=True)

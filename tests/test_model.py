@@ -362,7 +362,8 @@ def test_wide_linear_under_bf16_takes_the_transposed_copy_and_matches_nn_linear(
         assert calls == ([(210, 24)] if bf16 else [])  # the custom backward only under bf16
         for a, b in zip(got, want):
             assert a.dtype == b.dtype
-            torch.testing.assert_close(a, b, atol=0.05 if bf16 else 1e-6, rtol=0.02 if bf16 else 1e-5)
+            tol = dict(atol=0.05, rtol=0.02) if bf16 else dict(atol=1e-6, rtol=1e-5)
+            torch.testing.assert_close(a, b, **tol)
     assert lin.weight.grad.dtype == torch.float32
     # narrow layers keep PyTorch's backward
     calls.clear()
@@ -394,7 +395,8 @@ def _fault_rounds(setup: str) -> list[int]:
 
 def test_keep_freed_memory_reuses_freed_blocks_without_page_faults():
     """After keep_freed_memory a freed 64 MiB block is reused from the heap: once the heap
-    has it (the first round maps it, sometimes one more as the heap settles), allocating and touching it again costs no page faults.
+    has it (the first round maps it, sometimes one more as the heap settles), allocating and
+    touching it again costs no page faults.
     The setting before the 2026-12-13 fix (a trim threshold of 1 << 34, which ctypes masks
     to 0: trim at every free) faults every round."""
     rounds = _fault_rounds("from mtd.model.precision import keep_freed_memory\n"

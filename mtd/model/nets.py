@@ -28,7 +28,8 @@ from mtd.model import fused
 from mtd.model.fused import gru_gates, norm_act, rollout_fusable
 
 __all__ = ["MLP", "Encoder", "Decoder", "GRUCell", "ChannelNorm", "DeferredLinear", "Linear",
-           "PackedLinear", "packable", "activation", "conv_sizes", "decoder_size", "init_weights", "LN_EPS"]
+           "PackedLinear", "packable", "activation", "conv_sizes", "decoder_size", "init_weights",
+           "LN_EPS"]
 
 LN_EPS = 1e-3  # Keras LayerNormalization's default epsilon (DreamerV2)
 

@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from mtd.model import fused
+from mtd.model.nets import WIDE_INPUT
 
 __all__ = ["applies", "observe", "enabled"]
 
@@ -107,8 +108,7 @@ class _ObserveFn(torch.autograd.Function):
         rssm, dt, keep, noise = spec["rssm"], spec["dtype"], spec["keep"], spec["noise"]
         e1, eg, e2 = spec["eps"]
         ub = np.float32(rssm.gru.update_bias)
-        k = _k()
-        fused.match_threads()
+        k, run = _k(), fused._run  # _run: one caller at a time, PyTorch's thread count
         B, L, H = a_in.shape
         D, Z, S, C = rssm.deter, rssm.zdim, rssm.stoch, rssm.classes
         lins = rssm.loop_linears(dt)
@@ -134,14 +134,16 @@ class _ObserveFn(torch.autograd.Function):
             g1n, b1n, ggn, gbn, g2n, b2n = _params(g1, b1, gg, gb, g2, b2)
             noise_n = (noise if noise is not None else torch.zeros(1, 1, 1)).numpy()
             for t in range(L):
-                k.transition_in(_raw(lz._product(Xz[t], False)), a_n, t, g1n, b1n, e1, U1n,
-                                M1n, R1n, hs_n, keep_n, Xg_n[t])
-                k.gru(_raw(lg_._product(Xg[t], False)), t, ggn, gbn, eg, ub, hs_n, keep_n, XHn,
-                      RGn, Xph_n[t])
-                k.posterior_in(_raw(lph._product(Xph[t], False)), post_n, t, g2n, b2n, e2, U2n,
-                               M2n, R2n, Xpo_n[t])
-                k.sample(_raw(lpo._product(Xpo[t], False)), C, noise_n, t, noise is not None,
-                         keep_n, Pn, zs_n, Xz_n[t + 1] if t + 1 < L else zlast_n, lgs_n)
+                p1 = _raw(lz._product(Xz[t], False))
+                run(k.transition_in, p1, a_n, t, g1n, b1n, e1, U1n, M1n, R1n, hs_n, keep_n,
+                    Xg_n[t])
+                parts = _raw(lg_._product(Xg[t], False))
+                run(k.gru, parts, t, ggn, gbn, eg, ub, hs_n, keep_n, XHn, RGn, Xph_n[t])
+                p3 = _raw(lph._product(Xph[t], False))
+                run(k.posterior_in, p3, post_n, t, g2n, b2n, e2, U2n, M2n, R2n, Xpo_n[t])
+                logits = _raw(lpo._product(Xpo[t], False))
+                run(k.sample, logits, C, noise_n, t, noise is not None, keep_n, Pn, zs_n,
+                    Xz_n[t + 1] if t + 1 < L else zlast_n, lgs_n)
         ctx.save_for_backward(hs)
         ctx.spec, ctx.lins = spec, (lz, lg_, lph, lpo)
         ctx.saved = (keep, U1, M1, R1, U2, M2, R2, XH, RG, P, Xz, Xg, Xph, Xpo)
@@ -152,12 +154,10 @@ class _ObserveFn(torch.autograd.Function):
     def backward(ctx, gh_out, gz_out, glog):
         (hs,) = ctx.saved_tensors
         keep, U1, M1, R1, U2, M2, R2, XH, RG, P, Xz, Xg, Xph, Xpo = ctx.saved
-        ctx.saved = None
         lz, lg_, lph, lpo = ctx.lins
         rssm, dt = ctx.spec["rssm"], ctx.spec["dtype"]
         ub = np.float32(rssm.gru.update_bias)
-        k = _k()
-        fused.match_threads()
+        k, run = _k(), fused._run
         B, L, D = hs.shape
         H, Z, C = U1.shape[2], P.shape[2], rssm.classes
         with torch.autocast("cpu", enabled=False):
@@ -182,18 +182,23 @@ class _ObserveFn(torch.autograd.Function):
                                                    rssm.post_norm.bias)
             gz_prod = Gpo_n[0]  # not read at the last step
             for t in reversed(range(L)):
-                k.sample_back(gl_n, gz_n, gz_prod, keep_n, Pn, t, C, Gpo_n[t])
-                k.ln_elu_back(_raw(lpo._product(Gpo[t], True)), U2n, M2n, R2n, t, g2n, b2n,
-                              Gph_n[t], dg2n, db2n)
-                k.gru_back(gh_n, _raw(lph._product(Gph[t], True)), ghx_n, XHn, RGn, t, ggn,
-                           gbn, ub, hs_n, keep_n, Gg_n[t], dhp_n, dggn, dbgn)
-                k.transition_back(_raw(lg_._product(Gg[t], True)), U1n, M1n, R1n, t, g1n, b1n,
-                                  dhp_n, keep_n, Gz_n[t], ga_n, ghx_n, dg1n, db1n)
+                run(k.sample_back, gl_n, gz_n, gz_prod, keep_n, Pn, t, C, Gpo_n[t])
+                gx2 = _raw(lpo._product(Gpo[t], True))
+                run(k.ln_elu_back, gx2, U2n, M2n, R2n, t, g2n, b2n, Gph_n[t], dg2n, db2n)
+                gh_post = _raw(lph._product(Gph[t], True))
+                run(k.gru_back, gh_n, gh_post, ghx_n, XHn, RGn, t, ggn, gbn, ub, hs_n, keep_n,
+                    Gg_n[t], dhp_n, dggn, dbgn)
+                gcat = _raw(lg_._product(Gg[t], True))
+                run(k.transition_back, gcat, U1n, M1n, R1n, t, g1n, b1n, dhp_n, keep_n, Gz_n[t],
+                    ga_n, ghx_n, dg1n, db1n)
                 if t > 0:
                     gz_prod = _raw(lz._product(Gz[t], True))
 
             def weight_grad(G, X):
-                return (G.reshape(L * B, -1).t() @ X.reshape(L * B, -1)).float()
+                G, X = G.reshape(L * B, -1), X.reshape(L * B, -1)
+                # a transposed copy where the bf16 product over G^T's view is slow (nets.Linear)
+                wide = G.dtype == torch.bfloat16 and X.shape[1] >= WIDE_INPUT
+                return ((fused.transposed(G) if wide else G.t()) @ X).float()
 
             def bias_grad(G):
                 return G.reshape(L * B, -1).float().sum(0)

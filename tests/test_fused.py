@@ -215,17 +215,17 @@ def test_decoder_leaves_transposed_convolution_biases_to_the_fused_norm(monkeypa
                 p.add_(0.5 * torch.randn_like(p))
     feat, dy = torch.randn(128, 64), torch.randn(128, 3, 64, 64)
 
-    def run(types):
-        monkeypatch.setattr(nets, "FOLD_TYPES", types)
+    def run(fold):
+        monkeypatch.setattr(nets, "FOLD_BIAS", fold)
         return _param_grads(dec, feat, dy, "bf16")
 
     calls = []
     real = fused.ln_elu
     monkeypatch.setattr(fused, "ln_elu", lambda *a: calls.append(a[4] is not None) or real(*a))
-    plain = run(())
+    plain = run(False)
     assert calls == [False] * 3
     calls.clear()
-    folded = run((nets.ConvTranspose2d,))
+    folded = run(True)
     assert calls == [False, True, True]  # the two inner transposed convolutions' biases
     ref = _param_grads(dec, feat, dy, "fp32")
     for name in ref:  # both as close to float32 as each other (bf16 rounding)
@@ -236,7 +236,7 @@ def test_decoder_leaves_transposed_convolution_biases_to_the_fused_norm(monkeypa
     # where the kernel does not take the tensor after all, norm_act adds the bias itself
     monkeypatch.setattr(fused, "MIN_ELEMENTS", 1 << 40)
     calls.clear()
-    unfused = run((nets.ConvTranspose2d,))
+    unfused = run(True)
     assert calls == []
     for name in ref:
         assert _rel(unfused[name], ref[name].double()) < 0.03, name

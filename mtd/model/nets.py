@@ -213,7 +213,7 @@ def run_layers(layers: Sequence[nn.Module], x: torch.Tensor) -> torch.Tensor:
     return x
 
 
-FOLD_TYPES: tuple = ()  # set below: the convolutions whose bias the fused norm takes
+FOLD_BIAS = True  # transposed convolutions leave their bias to the fused norm (_folds_bias)
 
 
 def _folds_bias(mod: nn.Module, act: nn.Module, x: torch.Tensor) -> bool:
@@ -222,19 +222,20 @@ def _folds_bias(mod: nn.Module, act: nn.Module, x: torch.Tensor) -> bool:
     bf16 autocast, where that kernel runs. The kernel adds the bias in float32 and sums its
     gradient from the float32 input gradient it computes anyway, which spares the convolution's
     backward a pass over its output gradient (``sum`` over 800 x 48 x 30 x 30 bf16: 12-14 ms
-    at paper size). Should the kernel not apply after all, :func:`norm_act` adds the bias."""
-    return (type(mod) in FOLD_TYPES and mod.bias is not None and x.device.type == "cpu"
+    at paper size). Should the kernel not apply after all, :func:`norm_act` adds the bias.
+    Only :class:`ConvTranspose2d` does this: the encoder's convolutions gained nothing (oneDNN
+    sums their bias gradient inside, within noise)."""
+    return (FOLD_BIAS and type(mod) is ConvTranspose2d and mod.bias is not None
+            and x.device.type == "cpu"
             and mod.padding_mode == "zeros" and type(act) is nn.ELU and act.alpha == 1.0
             and torch.is_autocast_enabled("cpu")
             and torch.get_autocast_dtype("cpu") == torch.bfloat16
             and fused.fused_available() and not torch.compiler.is_compiling())
 
 
-def _without_bias(mod: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """``mod(x)`` without ``mod``'s bias (a convolution or transposed convolution)."""
-    if isinstance(mod, ConvTranspose2d):
-        return mod.forward(x, bias=False)
-    return F.conv2d(x, mod.weight, None, mod.stride, mod.padding, mod.dilation, mod.groups)
+def _without_bias(mod: "ConvTranspose2d", x: torch.Tensor) -> torch.Tensor:
+    """``mod(x)`` without ``mod``'s bias."""
+    return mod.forward(x, bias=False)
 
 
 def conv_sizes(size: int, kernels: Sequence[int]) -> list[int]:
@@ -487,9 +488,6 @@ def _window_backward(g: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, str
         xt = fused.transposed(xl) if xl.dtype == torch.bfloat16 else xl.t()
         gw = (xt @ windows).view(Ci, kh, kw, Co).permute(0, 3, 1, 2).contiguous()
     return gx, gw
-
-
-FOLD_TYPES = (ConvTranspose2d,)  # the encoder's convolutions gained nothing (oneDNN sums inside)
 
 
 class Encoder(nn.Module):

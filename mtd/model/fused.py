@@ -48,7 +48,7 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["norm_act", "ln_elu", "fused_available", "rollout_fusable", "gru_gates",
+__all__ = ["norm_act", "ln_elu", "fusable", "fused_available", "rollout_fusable", "gru_gates",
            "sample_onehot_bf16", "transposed", "windows", "images_fusable", "preprocess_bf16",
            "image_nll", "MIN_ELEMENTS"]
 

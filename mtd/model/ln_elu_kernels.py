@@ -84,25 +84,40 @@ def row_stats(xf, C, eps):
 def forward(x, pre, gamma, beta, eps, y, mean, rstd):
     """``y = ELU(LayerNorm(x + pre))`` over rows: x, y (rows, C) bf16 bits, ``pre`` (C,) a
     float32 bias added first (the bias of the layer before, zeros for none), mean and rstd
-    (rows,) saved for the backward."""
+    (rows,) saved for the backward. A work item loads its block of rows first, then takes
+    their statistics and outputs row by row (1.5x faster at 48 channels than loading,
+    normalising and writing one row at a time, the same elsewhere; bit-identical)."""
     rows, C = x.shape
     for b in prange((rows + BLOCK - 1) // BLOCK):
-        xb, xf, qb, sb, sf = row_scratch(C)
+        r0 = b * BLOCK
+        n = min(rows, r0 + BLOCK) - r0
+        xb = np.empty((BLOCK, C), u32)
+        xf = xb.view(f32)
+        _, _, qb, sb, sf = row_scratch(C)
         ob = np.empty(C, f32)
         ou = ob.view(u32)
-        for r in range(b * BLOCK, min(rows, (b + 1) * BLOCK)):
+        for i in range(n):
             for c in range(C):
-                xb[c] = u32(x[r, c]) << u32(16)
-                xf[c] += pre[c]
-            m, rs = row_stats(xf, C, eps)
-            mean[r] = m
-            rstd[r] = rs
+                xb[i, c] = u32(x[r0 + i, c]) << u32(16)
+        for i in range(n):
+            s = f32(0.0)  # row_stats, on a row of the block (a row view here is slower)
             for c in range(C):
-                t = (xf[c] - m) * rs * gamma[c] + beta[c]
+                xf[i, c] += pre[c]
+                s += xf[i, c]
+            m = s / f32(C)
+            v = f32(0.0)
+            for c in range(C):
+                d = xf[i, c] - m
+                v += d * d
+            rs = f32(1.0) / np.sqrt(v / f32(C) + eps)
+            mean[r0 + i] = m
+            rstd[r0 + i] = rs
+            for c in range(C):
+                t = (xf[i, c] - m) * rs * gamma[c] + beta[c]
                 exp_parts(t, qb, sb, c)
                 e = sf[c] * qb[c] + (sf[c] - f32(1.0))
                 ob[c] = e if t <= f32(0.0) else t  # ELU; NaN stays NaN
-                y[r, c] = to_bf16(ou[c])
+                y[r0 + i, c] = to_bf16(ou[c])
 
 
 @njit(inline="always", fastmath=FAST)

@@ -54,7 +54,11 @@ def test_image_nll_and_gradient_equal_the_float32_formula(dtype):
 
 
 def test_world_model_loss_uses_the_image_kernels_with_the_same_loss(monkeypatch):
+    from mtd.model import nets
+
     cfg, wm, data, noise = small_world_model(2, 4)
+    # the decoder's product + overlap-add forward (numba too) rounds otherwise: not this test's
+    monkeypatch.setattr(nets, "WINDOW_FORWARD_DTYPES", ())
     calls = []
     real_nll, real_pre = fused.image_nll, fused.preprocess_bf16
     monkeypatch.setattr(fused, "image_nll", lambda *a: calls.append("nll") or real_nll(*a))

@@ -318,7 +318,17 @@ def test_conv_transpose_gradients_equal_the_stock_module(channels_last, size, ke
     assert len(windows) == (size * size <= nets.WINDOW_PIXELS)
     for a, b in zip(*grads):
         torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-5)
+    forwards = []  # which forward ran under bf16: the product + overlap-add for <= 25 pixels
+    real_forward = nets._window_forward
+    monkeypatch.setattr(nets, "_window_forward",
+                        lambda *a: forwards.append(1) or real_forward(*a))
     _assert_bf16_gradients_close(ours, x, g, grads[0][1:])
+    assert len(forwards) == (size * size <= nets.WINDOW_PIXELS)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        yb = ours(x.clone().requires_grad_())
+    want = grads[0][0]
+    assert yb.dtype is torch.bfloat16 and yb.shape == want.shape
+    assert ((yb.float() - want).norm() / want.norm()).item() < 1e-2
     # without autograd: the stock forward
     with torch.no_grad():
         torch.testing.assert_close(ours(x), grads[0][0], atol=1e-5, rtol=1e-5)

@@ -35,7 +35,8 @@ float32 runs keep the PyTorch ops.
 Two layout copies (:mod:`mtd.model.layout_kernels`) stand in for strided ``contiguous()``
 copies that PyTorch makes slowly: :func:`transposed` (a weight's transpose, for its packed
 input-gradient product) and :func:`windows` (the window matrix of a transposed
-convolution's gradient).
+convolution's gradient); :func:`overlap_add`, the adjoint of :func:`windows`, finishes a
+transposed convolution computed as a product.
 """
 
 from __future__ import annotations
@@ -49,8 +50,8 @@ import torch
 from torch import nn
 
 __all__ = ["norm_act", "ln_elu", "fusable", "fused_available", "rollout_fusable", "gru_gates",
-           "sample_onehot_bf16", "transposed", "windows", "images_fusable", "preprocess_bf16",
-           "image_nll", "MIN_ELEMENTS"]
+           "sample_onehot_bf16", "transposed", "windows", "overlap_add", "images_fusable",
+           "preprocess_bf16", "image_nll", "MIN_ELEMENTS"]
 
 MIN_ELEMENTS = 1 << 16  # smaller tensors take the float32 LayerNorm (launch costs dominate)
 _LOCK = threading.Lock()  # one caller at a time into numba's thread pool
@@ -280,6 +281,34 @@ def windows(x: torch.Tensor, size: tuple[int, int], kernel: tuple[int, int],
     out = x.new_empty(N, H, W, kh, kw, C)
     _run(_kernels().layout.windows, _raw(x.contiguous()), _raw(out), sh, sw)
     return out
+
+
+def overlap_add(win: torch.Tensor, stride: tuple[int, int],
+                bias: torch.Tensor | None = None) -> torch.Tensor:
+    """The adjoint of :func:`windows`: windows ``win`` (N, H, W, kh, kw, C) added up into an
+    NHWC image (N, (H - 1) s_h + kh, (W - 1) s_w + kw, C), window (i, j) at
+    ``(s_h i, s_w j)``, plus a per-channel ``bias`` (C,) if given; in ``win``'s dtype, summed
+    in float32 (in numba for CPU bf16/float32, one rounding per output; else PyTorch adds,
+    one per window). No autograd."""
+    N, H, W, kh, kw, C = win.shape
+    sh, sw = stride
+    OH, OW = (H - 1) * sh + kh, (W - 1) * sw + kw
+    if bias is not None and tuple(bias.shape) != (C,):
+        raise ValueError(f"overlap_add: bias of shape ({C},) expected, got {tuple(bias.shape)}")
+    out = win.new_empty(N, OH, OW, C)
+    if _layout_copy(win) and win.dtype != torch.float16:
+        b = torch.zeros(C) if bias is None else bias.detach().float().contiguous()
+        src, dst = _raw(win.contiguous()), _raw(out)
+        if win.dtype == torch.float32:  # the kernel takes float32 as its bits
+            src, dst = src.view(np.uint32), dst.view(np.uint32)
+        _run(_kernels().layout.overlap_add, src.reshape(N, H, W, kh, kw * C), b.numpy(),
+             dst.reshape(N, OH, OW * C), sh, sw)
+        return out
+    out.zero_()
+    for a in range(kh):
+        for b in range(kw):
+            out[:, a:a + sh * (H - 1) + 1:sh, b:b + sw * (W - 1) + 1:sw] += win[:, :, :, a, b]
+    return out if bias is None else out + bias.to(out.dtype)
 
 
 # -- images ------------------------------------------------------------------------------------

@@ -434,6 +434,9 @@ class ConvTranspose2d(nn.ConvTranspose2d):
 class _ConvTransposeFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, weight, bias, mod: ConvTranspose2d):
+        if _window_forward_applies(x, mod):
+            return _conv_forward(ctx, x, weight, bias, mod, lambda x, w, b: _window_forward(
+                x, w, b, mod.stride))
         return _conv_forward(ctx, x, weight, bias, mod, lambda x, w, b: F.conv_transpose2d(
             x, w, b, mod.stride, mod.padding, mod.output_padding, mod.groups, mod.dilation))
 
@@ -461,6 +464,34 @@ def _window_backward_applies(x: torch.Tensor, mod: nn.ConvTranspose2d) -> bool:
     return (x.shape[2] * x.shape[3] <= WINDOW_PIXELS and mod.groups == 1
             and tuple(mod.padding) == (0, 0) and tuple(mod.dilation) == (1, 1)
             and tuple(mod.output_padding) == (0, 0))
+
+
+WINDOW_FORWARD_DTYPES = (torch.bfloat16, torch.float32)  # where _window_forward is faster
+
+
+def _window_forward_applies(x: torch.Tensor, mod: nn.ConvTranspose2d) -> bool:
+    return (x.dtype in WINDOW_FORWARD_DTYPES and _window_backward_applies(x, mod)
+            and fused.numba_available())
+
+
+def _window_forward(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
+                    stride) -> torch.Tensor:
+    """An unpadded transposed convolution of a small input as one matrix product and an
+    overlap-add: input pixel (i, j) writes the k x k window ``x[:, :, i, j] @ W`` at
+    ``(s i, s j)`` of the output, so ``windows = X @ W`` with X the (N H W, C_in) pixels and W
+    the (C_in, k k C_out) weight, then :func:`mtd.model.fused.overlap_add` adds the windows
+    up (float32 sums, one rounding, as in :func:`_window_backward`'s adjoint). Returns the
+    output channels_last. For the paper decoder's 5x5 -> 13x13 layer (192 -> 96, 800 images)
+    27-37 ms against oneDNN's 46-55 ms in bf16, 96-104 against 103-109 ms in float32
+    (docs/model.md, item 23). In bf16 the windows are rounded before they are added, so the
+    output carries ~1.4x oneDNN's rounding error (relative 2.4e-3 against 1.7e-3, both
+    against float32); in float32 it agrees with oneDNN to 6e-7."""
+    N, Ci, H, W = x.shape
+    _, Co, kh, kw = weight.shape
+    xl = x.permute(0, 2, 3, 1).reshape(N * H * W, Ci)  # free for a channels_last x
+    wm = weight.permute(0, 2, 3, 1).reshape(Ci, kh * kw * Co)
+    windows = (xl @ wm).view(N, H, W, kh, kw, Co)
+    return fused.overlap_add(windows, tuple(stride), bias).permute(0, 3, 1, 2)
 
 
 def _window_backward(g: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, stride,

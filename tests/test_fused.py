@@ -240,3 +240,26 @@ def test_decoder_leaves_transposed_convolution_biases_to_the_fused_norm(monkeypa
     assert calls == []
     for name in ref:
         assert _rel(unfused[name], ref[name].double()) < 0.03, name
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_kernels_leave_torch_thread_count_alone(threads):
+    """The first numba kernel starts numba's OpenMP pool, which set OpenMP's thread count (what
+    torch and oneDNN use) to all cores: a one-thread learner then ran on two. In a fresh
+    interpreter, the count set before stays, and numba's kernels use it too."""
+    import subprocess
+    import sys
+
+    code = (
+        "import torch, mtd, numba\n"
+        f"torch.set_num_threads({threads})\n"
+        "from mtd.model import fused\n"
+        "x = torch.randn(100_000, 64).bfloat16()\n"
+        "fused.ln_elu(x, torch.ones(64), torch.zeros(64), 1e-3)\n"
+        "print(torch.get_num_threads(), numba.get_num_threads(),\n"
+        "      numba.config.NUMBA_NUM_THREADS)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True)
+    torch_threads, numba_threads, numba_max = map(int, out.stdout.split())
+    assert torch_threads == threads
+    assert numba_threads == min(threads, numba_max)

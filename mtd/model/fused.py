@@ -109,11 +109,34 @@ def _run(kernel, *args) -> None:
 
 def match_threads() -> None:
     """Gives numba's parallel kernels, in the calling thread, as many threads as PyTorch's
-    intra-op pool."""
+    intra-op pool (starting numba's thread pool first, see :func:`_launch_numba_pool`)."""
     numba = _kernels().numba
-    threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
+    want = torch.get_num_threads()
+    _launch_numba_pool(numba, want)
+    threads = max(1, min(want, numba.config.NUMBA_NUM_THREADS))
     if numba.get_num_threads() != threads:
         numba.set_num_threads(threads)
+
+
+_POOL_STARTED = False
+
+
+def _launch_numba_pool(numba, torch_threads: int) -> None:
+    """Starts numba's thread pool once per process and puts PyTorch's thread count back.
+
+    numba's OpenMP threading layer shares PyTorch's libgomp, and starting its pool sets
+    OpenMP's thread count in the calling thread to ``NUMBA_NUM_THREADS`` (all cores), which is
+    what PyTorch's ``get_num_threads`` reads and oneDNN and ATen then use: a learner given
+    one CPU (``run.learner_cpus: 1``, or a test with one torch thread) silently ran its
+    convolutions and products on two, beside the env actors on the same cores (two such
+    processes side by side: 33-37 s per 100 tiny updates against 8 s alone)."""
+    global _POOL_STARTED
+    if _POOL_STARTED:
+        return
+    numba.get_num_threads()  # launches the pool
+    if torch.get_num_threads() != torch_threads:
+        torch.set_num_threads(torch_threads)
+    _POOL_STARTED = True
 
 
 class _LNELU(torch.autograd.Function):

@@ -19,6 +19,11 @@ run:
   envs_per_actor: 4
   num_shards: 1
   learner_cpus: 1
+  # Two torch threads on the learner's one reserved CPU: the env actor waits for the
+  # learner most of the time (train_every 10), so the overlap costs little, and on 2 cores
+  # `make demo` took 335 s with two threads against 436 s with one (2026-12-13, docs/model.md
+  # item 25). Ray still reserves 1 + 1 CPUs, so the preset fits a 2-core `ray start`.
+  learner_threads: 2
   broadcast_every: 10
   checkpoint_every: 200
   log_every: 20

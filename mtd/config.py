@@ -123,7 +123,8 @@ class RunConfig:
     num_env_actors: int = 2  # Ray env actors
     envs_per_actor: int = 4  # envs stepped by each env actor through one policy call
     num_shards: int = 2  # replay shard actors
-    learner_cpus: int = 1  # CPUs given to the learner actor (torch threads)
+    learner_cpus: int = 1  # CPUs given to the learner actor (Ray's num_cpus; torch threads)
+    learner_threads: int = 0  # the learner's torch threads, when not learner_cpus (0)
     broadcast_every: int = 10  # publish actor weights every N updates
     checkpoint_every: int = 1000  # full checkpoint every N updates (and at shutdown)
     log_every: int = 50  # TensorBoard scalars every N updates
@@ -315,6 +316,11 @@ _POSITIVE = (
 )
 
 
+def learner_threads(run: "RunConfig") -> int:
+    """The learner's torch threads: ``run.learner_threads``, or ``run.learner_cpus`` if 0."""
+    return run.learner_threads or run.learner_cpus
+
+
 def _check(cfg: Config) -> None:
     for key, choices in _CHOICES.items():
         section, name = key.split(".")
@@ -329,6 +335,9 @@ def _check(cfg: Config) -> None:
             raise ConfigError(f"config key {key!r} must be positive, got {value!r}")
     if cfg.replay.prefill < 0:
         raise ConfigError(f"config key 'replay.prefill' must be >= 0, got {cfg.replay.prefill}")
+    if cfg.run.learner_threads < 0:
+        raise ConfigError(f"config key 'run.learner_threads' must be >= 0 (0: run.learner_cpus), "
+                          f"got {cfg.run.learner_threads}")
     if cfg.run.precision == "fp16" and cfg.run.device == "cpu":
         raise ConfigError("config key 'run.precision' is fp16, which needs CUDA, but 'run.device' "
                           "is cpu; use precision bf16, fp32 or auto on CPU")

@@ -80,6 +80,7 @@ def test_round_trip_dict():
     ("run.precision=fp8", r"'run.precision' must be one of auto, fp32, bf16, fp16"),
     ("model.deter=0", r"'model.deter' must be positive"),
     ("replay.prefill=-1", r"'replay.prefill' must be >= 0"),
+    ("run.learner_threads=-1", r"'run.learner_threads' must be >= 0 \(0: run.learner_cpus\)"),
     ("model.deter", r"must look like section.key=value"),
 ])
 def test_override_errors(override, match):
@@ -120,3 +121,12 @@ def test_base_presets(tmp_path):
     bad.write_text("base: nope\n")
     with pytest.raises(ConfigError, match="unknown config 'nope'"):
         load_config(bad)
+
+
+def test_learner_threads_default_to_learner_cpus():
+    from mtd.config import learner_threads
+
+    assert learner_threads(load_config("test").run) == 1  # 0: run.learner_cpus
+    assert learner_threads(load_config("test", ["run.learner_cpus=3"]).run) == 3
+    assert learner_threads(load_config("laptop").run) == 2  # on its 1 reserved CPU
+    assert load_config("laptop").run.learner_cpus == 1

@@ -52,7 +52,7 @@ def cluster():
 
 def test_cluster_run(cluster, tmp_path):
     _, workers = cluster
-    cfg = tiny_cfg("run.eval_every=100", "run.eval_episodes=2")
+    cfg = tiny_cfg("run.eval_every=100", "run.eval_episodes=2", "run.learner_threads=2")
     steps = 3000
     summary = run_training(cfg, "test", "cpa", steps, 0, tmp_path / "run", env_spec(cfg),
                            progress=False, log=lambda *a: None)
@@ -61,6 +61,9 @@ def test_cluster_run(cluster, tmp_path):
     assert summary["env_steps"] - steps < cfg.run.num_env_actors * cfg.run.envs_per_actor
     assert summary["updates"] == expected_updates(cfg, summary["env_steps"])
     assert summary["train_ratio_achieved"] == pytest.approx(1 / cfg.run.train_every, rel=0.05)
+    # the learner runs run.learner_threads torch threads on its run.learner_cpus (1) CPU,
+    # also after its numba kernels have started numba's thread pool
+    assert summary["learner_threads"] == 2 and cfg.run.learner_cpus == 1
     assert sorted(summary["env_actor_nodes"]) == sorted(workers)  # one env actor per worker
     assert all(n > 0 for n in summary["replay_episodes_per_shard"])  # every shard got data
     assert all(v > 0 for v in summary["policy_versions"])  # actors ran the learner's policy

@@ -16,7 +16,7 @@ import numpy as np
 import ray
 
 from mtd import runlog
-from mtd.config import config_from_dict
+from mtd.config import config_from_dict, learner_threads
 from mtd.envs import make_env
 from mtd.loop import Collector
 from mtd.replay import ReplayShard, parse_strategy
@@ -246,7 +246,7 @@ class Learner:
         from mtd.model import Agent
 
         self.cfg = config_from_dict(cfg)
-        torch.set_num_threads(max(1, self.cfg.run.learner_cpus))
+        torch.set_num_threads(learner_threads(self.cfg.run))
         self.run_dir = Path(run_dir)
         self.ckpt_dir = self.run_dir / runlog.CHECKPOINT_DIR
         self.ckpt_dir.mkdir(parents=True, exist_ok=True)
@@ -361,8 +361,11 @@ class Learner:
         return self.info()
 
     def info(self) -> dict:
+        import torch
+
         total = self.wait_s + self.train_s
         return {"updates": self.agent.updates, "wait_s": self.wait_s, "train_s": self.train_s,
+                "torch_threads": torch.get_num_threads(),
                 "wait_fraction": self.wait_s / total if total else 0.0,
                 "updates_per_s": self.agent.updates / total if total else 0.0,
                 "restored": self.restored,

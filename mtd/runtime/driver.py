@@ -253,6 +253,7 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
         learner_wait_fraction=learner_info.get("wait_fraction"),
         learner_updates_per_s=learner_info.get("updates_per_s"),
         learner_restored=learner_info.get("restored"),
+        learner_threads=learner_info.get("torch_threads"),
         env_actor_nodes=sorted({a["node_id"] for a in actor_infos}),
         learner_node=learner_info.get("node_id"),
         policy_versions=[a["version"] for a in actor_infos],

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import torch
 
 from mtd.config import load_config
@@ -20,3 +23,11 @@ def small_world_model(batch: int, length: int):
     data = batch_to_tensors(random_batch(batch, length, 3, 5, (32, 32, 3)), torch.device("cpu"))
     noise = uniform((length, batch, cfg.model.stoch), torch.Generator().manual_seed(0))
     return cfg, wm, data, noise
+
+
+def fresh_python(code: str) -> str:
+    """The stdout of ``code`` run in a fresh interpreter (for process-wide state: allocator
+    settings, thread pools)."""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True)
+    return out.stdout

@@ -10,6 +10,11 @@ from mtd.model import fused
 from mtd.model.nets import LN_EPS, Encoder, LayerNorm, MLP
 from mtd.model.precision import cpu_has_bf16
 
+try:
+    from model_helpers import fresh_python
+except ImportError:  # tests imported as a package
+    from tests.model_helpers import fresh_python
+
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
@@ -247,9 +252,6 @@ def test_kernels_leave_torch_thread_count_alone(threads):
     """The first numba kernel starts numba's OpenMP pool, which set OpenMP's thread count (what
     torch and oneDNN use) to all cores: a one-thread learner then ran on two. In a fresh
     interpreter, the count set before stays, and numba's kernels use it too."""
-    import subprocess
-    import sys
-
     code = (
         "import torch, mtd, numba\n"
         f"torch.set_num_threads({threads})\n"
@@ -258,8 +260,6 @@ def test_kernels_leave_torch_thread_count_alone(threads):
         "fused.ln_elu(x, torch.ones(64), torch.zeros(64), 1e-3)\n"
         "print(torch.get_num_threads(), numba.get_num_threads(),\n"
         "      numba.config.NUMBA_NUM_THREADS)\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=120, check=True)
-    torch_threads, numba_threads, numba_max = map(int, out.stdout.split())
+    torch_threads, numba_threads, numba_max = map(int, fresh_python(code).split())
     assert torch_threads == threads
     assert numba_threads == min(threads, numba_max)

@@ -9,9 +9,9 @@ from mtd.model.precision import resolve_precision
 from mtd.model.rssm import RSSM, sample_index, sample_onehot, uniform
 
 try:
-    from model_helpers import small_world_model
+    from model_helpers import fresh_python, small_world_model
 except ImportError:  # tests imported as a package
-    from tests.model_helpers import small_world_model
+    from tests.model_helpers import fresh_python, small_world_model
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
@@ -386,9 +386,6 @@ def test_wide_linear_under_bf16_takes_the_transposed_copy_and_matches_nn_linear(
 def _fault_rounds(setup: str) -> list[int]:
     """Minor page faults of 8 rounds of allocating, touching and freeing 64 MiB, in a fresh
     interpreter after ``setup``."""
-    import subprocess
-    import sys
-
     code = (
         "import ctypes, resource, torch\n" + setup +
         "def faults():\n"
@@ -398,9 +395,7 @@ def _fault_rounds(setup: str) -> list[int]:
         "    del x\n"
         "    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0\n"
         "print(*[faults() for _ in range(8)])\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=120, check=True)
-    return [int(v) for v in out.stdout.split()]
+    return [int(v) for v in fresh_python(code).split()]
 
 
 def test_keep_freed_memory_reuses_freed_blocks_without_page_faults():

@@ -483,7 +483,7 @@ def _window_forward(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | 
     up (float32 sums, one rounding, as in :func:`_window_backward`'s adjoint). Returns the
     output channels_last. For the paper decoder's 5x5 -> 13x13 layer (192 -> 96, 800 images)
     27-37 ms against oneDNN's 46-55 ms in bf16, 96-104 against 103-109 ms in float32
-    (docs/model.md, item 23). In bf16 the windows are rounded before they are added, so the
+    (docs/model.md, item 24). In bf16 the windows are rounded before they are added, so the
     output carries ~1.4x oneDNN's rounding error (relative 2.4e-3 against 1.7e-3, both
     against float32); in float32 it agrees with oneDNN to 6e-7."""
     N, Ci, H, W = x.shape

@@ -71,8 +71,8 @@ def sample_onehot_bf16(logits, u, out):
     float32 uniforms, out (N, S * C) bf16 bits (1.0 at index #{c: cdf_c < u}, clamped to
     C - 1; cdf the running sum of softmax(logits) in float32). Each pass (load, maxima,
     exponentials, sums and search) runs over all S categoricals of a row before the next:
-    1.7x faster than one categorical at a time at the paper's 32 x 32 (0.65-0.85 against
-    1.3 ms for 755 rows), bit-identical."""
+    at the paper's 32 x 32, 0.72-1.02 against 1.4-1.6 ms for 755 rows one categorical at a
+    time (docs/model.md, item 26), bit-identical."""
     rows, S, C = logits.shape
     one = np.uint16(0x3F80)  # bf16 1.0
     for b in prange((rows + BLOCK - 1) // BLOCK):

@@ -100,16 +100,9 @@ def forward(x, pre, gamma, beta, eps, y, mean, rstd):
             for c in range(C):
                 xb[i, c] = u32(x[r0 + i, c]) << u32(16)
         for i in range(n):
-            s = f32(0.0)  # row_stats, on a row of the block (a row view here is slower)
             for c in range(C):
                 xf[i, c] += pre[c]
-                s += xf[i, c]
-            m = s / f32(C)
-            v = f32(0.0)
-            for c in range(C):
-                d = xf[i, c] - m
-                v += d * d
-            rs = f32(1.0) / np.sqrt(v / f32(C) + eps)
+            m, rs = row_stats(xf[i], C, eps)
             mean[r0 + i] = m
             rstd[r0 + i] = rs
             for c in range(C):

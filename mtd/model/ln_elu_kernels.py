@@ -85,7 +85,7 @@ def forward(x, pre, gamma, beta, eps, y, mean, rstd):
     """``y = ELU(LayerNorm(x + pre))`` over rows: x, y (rows, C) bf16 bits, ``pre`` (C,) a
     float32 bias added first (the bias of the layer before, zeros for none), mean and rstd
     (rows,) saved for the backward. A work item loads its block of rows first, then takes
-    their statistics and outputs row by row (1.37x faster at 48 channels than loading,
+    their statistics and outputs row by row (~1.3x faster at 48 channels than loading,
     normalising and writing one row at a time, the same elsewhere; bit-identical)."""
     rows, C = x.shape
     for b in prange((rows + BLOCK - 1) // BLOCK):

@@ -11,7 +11,7 @@ DEMO_STEPS ?= 12000
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo random-demo test clean-venv
+.PHONY: demo random-demo test gpu-wheels clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -28,6 +28,16 @@ random-demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# Wheels of the packages a GPU machine with PyTorch but no network lacks (the lent device
+# machines: Python 3.12, see cluster/gpu-check.sh), at the versions of this venv; all are
+# pure Python, ~1 MB together.
+GPU_WHEELS := gymnasium farama-notifications crafter opensimplex ruamel.yaml
+gpu-wheels: $(STAMP)
+	rm -rf .whl && mkdir -p .whl
+	$(PY) -m pip wheel --quiet --no-deps -w .whl $$($(PY) -m pip freeze | \
+	    grep -iE '^($(subst $() ,|,$(subst .,\.,$(GPU_WHEELS))))==')
+	ls .whl
 
 clean-venv:
 	rm -rf $(VENV)

@@ -1,0 +1,144 @@
+"""``python -m mtd.bench training --config paper --device cuda``: a short real training run.
+
+The Ray-free loop (:func:`mtd.loop.train`) on the config's env with the config's model, as a
+researcher's run would go, only short: ``--prefill`` random-policy env steps (default: the
+config's ``replay.prefill``), then ``--updates`` learner updates, one per ``run.train_every``
+env steps, acting with the agent's policy in between, relabeling with ``--strategy``. Prints
+
+* the prefill's env steps per second (random policy, the env alone);
+* the training phase: updates, env steps and their rates end to end (env, acting, replay
+  sampling and the learner together);
+* the learner's ``train_step`` timed inside the loop (CUDA synchronised after each): median
+  and mean seconds and the updates per second they make, on real replayed batches;
+* the world-model loss and the task head's accuracy over the first and last ``--window``
+  updates (a run that learns lowers the one and raises the other);
+
+and with ``--json PATH`` writes the same figures as JSON. This is the "short real training
+run" of the GPU check (``cluster/gpu-check.sh``); it runs on CPU too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+from mtd.bench.common import machine
+from mtd.config import apply_overrides, load_config
+
+
+def _timed(agent, times: list[float]):
+    """Wraps ``agent.train_step`` so that each call's wall time (CUDA synchronised) is kept."""
+    step = agent.train_step
+
+    def train_step(batch):
+        import torch
+
+        t0 = time.perf_counter()
+        out = step(batch)
+        if agent.device.type == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+        return out
+
+    agent.train_step = train_step
+
+
+def _mean(rows: list[dict], key: str) -> float | None:
+    vals = [r[key] for r in rows if key in r]
+    return statistics.fmean(vals) if vals else None
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m mtd.bench training", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="paper", help="preset name or YAML path")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides")
+    p.add_argument("--device", default=None, help="cpu / cuda (default: run.device)")
+    p.add_argument("--strategy", default="cpa", help="relabel strategy (default: cpa)")
+    p.add_argument("--prefill", type=int, default=None,
+                   help="random-policy env steps first (default: replay.prefill)")
+    p.add_argument("--updates", type=int, default=200, help="learner updates after the prefill")
+    p.add_argument("--window", type=int, default=20, help="updates averaged for first/last loss")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None, metavar="PATH", help="also write the figures here")
+    args = p.parse_args(argv)
+    if args.updates < 1 or args.window < 1:
+        p.error(f"--updates and --window must be >= 1, got {args.updates} and {args.window}")
+    if args.prefill is not None and args.prefill < 1:
+        p.error(f"--prefill must be >= 1, got {args.prefill}")
+    overrides = list(args.set)
+    if args.device:
+        overrides.append(f"run.device={args.device}")
+    if args.prefill is not None:
+        overrides.append(f"replay.prefill={args.prefill}")
+    cfg = apply_overrides(load_config(args.config), overrides)
+
+    from mtd.loop import _make_agent, env_spec, train  # torch and the envs load here
+
+    spec = env_spec(cfg)
+    agent = _make_agent(cfg, spec, args.seed)
+    times: list[float] = []
+    _timed(agent, times)
+    rows: list[dict] = []
+    marks: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    def on_update(n: int, m: dict) -> None:
+        if n == 1:
+            marks["first_update"] = time.perf_counter() - times[-1]
+        rows.append(m)
+
+    prefill, every = cfg.replay.prefill, cfg.run.train_every
+    steps = prefill + args.updates * every
+    _, result = train(cfg, args.strategy, steps, seed=args.seed, agent=agent,
+                      on_update=on_update)
+    total = time.perf_counter() - t0
+    if not result.updates:
+        print(f"error: no learner update ran in {result.env_steps} env steps: no episode had "
+              f"finished by then (updates wait for one in replay); raise --prefill above the "
+              f"env's episode length times run.envs_per_actor ({cfg.run.envs_per_actor})")
+        return 1
+    t_prefill = marks.get("first_update", t0 + total) - t0
+    t_train = total - t_prefill
+    window = min(args.window, len(rows))
+    figures = {
+        "machine": machine(), "config": args.config, "env": cfg.env.kind,
+        "device": str(agent.device), "precision": agent.precision.name,
+        "strategy": args.strategy, "batch": cfg.replay.batch, "length": cfg.replay.length,
+        "train_every": every, "prefill_steps": prefill, "prefill_seconds": t_prefill,
+        "env_steps": result.env_steps, "updates": result.updates, "seconds": total,
+        "train_seconds": t_train,
+        "train_env_steps_per_s": (result.env_steps - prefill) / t_train,
+        "train_updates_per_s": result.updates / t_train,
+        "train_step_median_s": statistics.median(times),
+        "train_step_mean_s": statistics.fmean(times),
+        "episodes": len(result.episodes),
+        "model_loss_first": _mean(rows[:window], "model_loss"),
+        "model_loss_last": _mean(rows[-window:], "model_loss"),
+        "task_accuracy_first": _mean(rows[:window], "task_accuracy"),
+        "task_accuracy_last": _mean(rows[-window:], "task_accuracy"),
+    }
+    f = figures
+    print(f"machine: {f['machine']}")
+    print(f"config {args.config} on {f['env']}: device {f['device']}, precision "
+          f"{f['precision']}, batch {f['batch']} x {f['length']}, train_every {every}, "
+          f"strategy {args.strategy}")
+    print(f"prefill: {prefill} env steps in {t_prefill:.1f} s "
+          f"({prefill / max(t_prefill, 1e-9):.0f} env steps/s, random policy)")
+    print(f"training: {result.updates} updates, {result.env_steps - prefill} env steps in "
+          f"{t_train:.1f} s ({f['train_updates_per_s']:.2f} updates/s, "
+          f"{f['train_env_steps_per_s']:.1f} env steps/s end to end)")
+    print(f"learner train_step in the loop: median {f['train_step_median_s']:.3f} s, mean "
+          f"{f['train_step_mean_s']:.3f} s ({1 / f['train_step_median_s']:.2f} updates/s by the "
+          f"median)")
+    for key, name in (("model_loss", "world-model loss"), ("task_accuracy", "task accuracy")):
+        first, last = f[f"{key}_first"], f[f"{key}_last"]
+        if first is not None:
+            print(f"{name}: first {window} updates {first:.4f}, last {window} updates {last:.4f}")
+    print(f"episodes finished: {f['episodes']}; {total:.1f} s in all")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(figures, fh, indent=1)
+    return 0

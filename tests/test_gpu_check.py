@@ -1,0 +1,63 @@
+"""The GPU check script (cluster/gpu-check.sh) and the training benchmark it runs, on CPU.
+
+The script is meant for a lent machine with a GPU; here it runs every step but the compiled
+one on CPU with the test and tiny presets, so that a change that breaks a step shows up
+before a GPU session spends its minutes on it.
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_gpu_check_script_runs_every_step_on_cpu(tmp_path):
+    env = dict(os.environ, OUT=str(tmp_path), PYTHON=sys.executable, MTD_CHECK_DEVICE="cpu",
+               MTD_CHECK_CONFIG="test", MTD_CHECK_TRAIN_CONFIG="tiny", MTD_CHECK_REPEATS="2",
+               MTD_CHECK_UPDATES="12", MTD_CHECK_PREFILL="100", MTD_CHECK_COMPILE="0",
+               MTD_CHECK_WHEELS=str(tmp_path / "no-wheels"), OMP_NUM_THREADS="1")
+    proc = subprocess.run(["bash", str(ROOT / "cluster" / "gpu-check.sh")], env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    summary = (tmp_path / "summary.txt").read_text().splitlines()
+    assert [line.split(":")[0] for line in summary] == ["versions", "learner", "training",
+                                                        "profile"]
+    assert all(" exit 0 in " in line for line in summary), summary
+    learner = (tmp_path / "learner.txt").read_text()
+    assert "fp32 eager" in learner and "fast path" in learner and "speed-up" in learner
+    assert "phases of one fast-path update" in (tmp_path / "profile.txt").read_text()
+    figures = json.loads((tmp_path / "training.json").read_text())
+    assert figures["device"] == "cpu" and figures["env"] == "tiny"
+    assert figures["updates"] == 12 and figures["prefill_steps"] == 100
+    # one update per train_every (2) env steps after the prefill; envs step in lockstep
+    assert figures["env_steps"] >= 100 + 12 * 2
+    assert figures["train_updates_per_s"] > 0 and figures["train_step_median_s"] > 0
+    assert figures["episodes"] > 0 and figures["model_loss_first"] > 0
+
+
+def test_gpu_check_script_fails_when_a_step_fails(tmp_path):
+    env = dict(os.environ, OUT=str(tmp_path), PYTHON=sys.executable, MTD_CHECK_DEVICE="cpu",
+               MTD_CHECK_CONFIG="no-such-preset", MTD_CHECK_TRAIN_CONFIG="no-such-preset",
+               MTD_CHECK_COMPILE="0", MTD_CHECK_WHEELS=str(tmp_path / "no-wheels"))
+    proc = subprocess.run(["bash", str(ROOT / "cluster" / "gpu-check.sh")], env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    summary = (tmp_path / "summary.txt").read_text()
+    assert "versions: exit 0" in summary and "learner: exit 0" not in summary
+
+
+def test_training_benchmark_refuses_bad_arguments_and_says_why(capsys, one_thread):
+    from mtd.bench import training
+
+    with pytest.raises(SystemExit):
+        training.main(["--config", "tiny", "--updates", "0"])
+    assert "--updates and --window must be >= 1" in capsys.readouterr().err
+    # tiny episodes last 10 steps: after one prefill step and one update's 2 steps none has
+    # finished, so no update can run, and the benchmark says so instead of dividing by zero
+    assert training.main(["--config", "tiny", "--prefill", "1", "--updates", "1"]) == 1
+    assert "no learner update ran" in capsys.readouterr().out

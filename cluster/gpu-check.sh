@@ -19,7 +19,8 @@
 # passed. Settings (environment): MTD_CHECK_DEVICE (cuda), MTD_CHECK_CONFIG (paper),
 # MTD_CHECK_TRAIN_CONFIG (the same), MTD_CHECK_REPEATS (20), MTD_CHECK_UPDATES (300),
 # MTD_CHECK_PREFILL (the config's), MTD_CHECK_COMPILE (1; 0 skips step 5),
-# MTD_CHECK_LIMIT (seconds per step, 150), MTD_CHECK_WHEELS (.whl), PYTHON (python3). The tests run it on CPU with the tiny preset.
+# MTD_CHECK_LIMIT (seconds per step, 150), MTD_CHECK_WHEELS (.whl), PYTHON (python3).
+# tests/test_gpu_check.py runs it on CPU with the test and tiny presets.
 set -u -o pipefail
 cd "$(dirname "$0")/.."
 export PYTHONUNBUFFERED=1

@@ -12,7 +12,8 @@
 # 3. a short real training run (`python -m mtd.bench training`): Multi-Task Crafter, prefill,
 #    then learner updates on replayed batches, updates/s and env steps/s end to end;
 # 4. a profile of one fast-path update;
-# 5. the fast path under torch.compile (run.compile=true), fast path only.
+# 5. the fast path eager against the same under torch.compile (run.compile=true: encoder,
+#    decoder, the recurrent steps), interleaved in one process, and the compilation time.
 #
 # Each step has its own time limit, so a hang costs that step only; every step's output
 # goes to $OUT (default runs/gpu-check) as it is printed, and summary.txt lists which steps
@@ -71,7 +72,7 @@ step profile "$PY" -m mtd.bench learner --config "$CONFIG" --device "$DEVICE" --
     --skip-fp32 --repeats 3 --warmup 2 --profile --rows 25
 if [ "$COMPILE" != 0 ]; then
     step compile "$PY" -m mtd.bench learner --config "$CONFIG" --device "$DEVICE" --threads 0 \
-        --skip-fp32 --set run.compile=true --repeats "$REPEATS" --warmup 3
+        --skip-fp32 --compile-ab --repeats "$REPEATS" --warmup 3
 fi
 cat "$OUT/summary.txt"
 ! grep -qv "exit 0 " "$OUT/summary.txt"

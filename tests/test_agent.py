@@ -352,6 +352,25 @@ def test_learner_benchmark_runs(capsys):
     assert "machine:" in out
 
 
+def test_learner_benchmark_compile_ab(capsys, monkeypatch):
+    """``--compile-ab`` times a run.compile=true agent beside the fast path (the compiler
+    itself replaced by the identity here: the compiled update is tested above)."""
+    from mtd.bench import learner
+
+    compiled = []
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: compiled.append(fn) or fn)
+    args = ["--config", "test", "--repeats", "2", "--warmup", "0", "--threads", "0",
+            "--tasks", "3", "--actions", "4", "--skip-fp32", "--compile-ab"]
+    assert learner.main(args) == 0
+    out = capsys.readouterr().out
+    assert "first compiled update (compilation):" in out
+    assert "fast compiled median" in out and "speed-up of compiling it:" in out
+    assert "fp32 eager" not in out and len(compiled) == 4  # encoder, decoder, two steps
+    with pytest.raises(SystemExit):
+        learner.main(args + ["--set", "run.compile=true"])
+    assert "leave run.compile false" in capsys.readouterr().err
+
+
 def test_weight_decay_is_decoupled_and_not_scaled_by_the_learning_rate():
     # DreamerV2: w <- (1 - wd) w before the Adam step; with zero gradients only the decay acts
     agent = _agent("optim.weight_decay=0.01", "optim.model_lr=0.001")
@@ -360,3 +379,53 @@ def test_weight_decay_is_decoupled_and_not_scaled_by_the_learning_rate():
     w.grad = torch.zeros_like(w)
     agent.model_opt.step()
     torch.testing.assert_close(w.detach(), 0.99 * before)
+
+
+def test_run_compile_compiles_the_recurrent_steps_and_matches_eager(monkeypatch, tmp_path):
+    """``run.compile``: the encoder, the decoder, the posterior loop's step (where the fused
+    CPU loop does not apply, as on CUDA: turned off here) and the rollout's step run compiled
+    (inductor, C++ on CPU, a fresh cache), without graph breaks, and two updates on batches
+    with different numbers of imagination starts (the rollout's step recompiles once, with a
+    dynamic batch) give the eager float32 path's metrics and weights."""
+    from torch._dynamo.utils import counters
+
+    from mtd.model import observe_loop
+
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))
+    monkeypatch.setattr(observe_loop, "enabled", lambda: False)
+    torch._dynamo.reset()
+    counters.clear()
+    try:
+        eager = _agent("run.precision=fp32")
+        comp = _agent("run.precision=fp32", "run.compile=true")
+        assert eager.imagine_step is None and not eager.wm.compiled
+        assert set(comp.wm.compiled) == {"encoder", "decoder", "observe_step"}
+        calls = {"observe": 0, "imagine": 0}
+
+        def counted(name, fn):
+            def call(*args):
+                calls[name] += 1
+                return fn(*args)
+            return call
+
+        comp.wm.compiled["observe_step"] = counted("observe", comp.wm.compiled["observe_step"])
+        comp.imagine_step = counted("imagine", comp.imagine_step)
+        starts = []
+        for seed in (0, 1):
+            batch = _batch(seed)
+            batch["mask"][0, : 4 * seed] = 0  # fewer starts in the second
+            starts.append(batch["mask"].sum())
+            m0, m1 = eager.train_step(batch), comp.train_step(batch)
+            assert m0.keys() == m1.keys()
+            for k in m0:
+                assert m1[k] == pytest.approx(m0[k], rel=1e-4, abs=1e-5), k
+        assert starts[0] != starts[1]
+        L, H = _batch()["action"].shape[1], eager.cfg.behavior.horizon
+        assert calls == {"observe": 2 * (L - 1), "imagine": 2 * H}  # step 0 of a loop: eager
+        assert not counters["graph_break"], dict(counters["graph_break"])
+        assert counters["stats"]["unique_graphs"] >= 4
+        pe, pc = _params(eager), _params(comp)
+        for k in pe:
+            assert torch.allclose(pc[k], pe[k], rtol=1e-4, atol=1e-6), k
+    finally:
+        torch._dynamo.reset()

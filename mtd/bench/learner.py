@@ -145,6 +145,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--actions", type=int, default=17)
     p.add_argument("--device", default=None, help="cpu / cuda (default: run.device)")
     p.add_argument("--skip-fp32", action="store_true", help="time the fast path only")
+    p.add_argument("--compile-ab", action="store_true",
+                   help="also time the fast path with run.compile=true, interleaved with it")
     p.add_argument("--profile", action="store_true", help="print a profile of the fast path")
     p.add_argument("--rows", type=int, default=30, help="profile rows")
     args = p.parse_args(argv)
@@ -178,6 +180,15 @@ def main(argv: list[str] | None = None) -> int:
     if not args.skip_fp32:
         agents["fp32 eager"], repeats["fp32 eager"] = base, args.fp32_repeats or args.repeats
     agents["fast path"], repeats["fast path"] = fast, args.repeats
+    if args.compile_ab:
+        if cfg.run.compile:
+            p.error("--compile-ab compares against run.compile=true: leave run.compile false")
+        agents["fast compiled"] = _agent(apply_overrides(cfg, ["run.compile=true"]),
+                                         cfg.run.precision, args)
+        repeats["fast compiled"] = args.repeats
+        t0 = time.perf_counter()
+        agents["fast compiled"].train_step(batch)
+        print(f"first compiled update (compilation): {time.perf_counter() - t0:.1f} s")
     load0 = os.getloadavg()[0]
     results = _time(agents, batch, repeats, args.warmup)
     print(f"seconds per full update (world model + actor + critic); 1-min load average "
@@ -185,12 +196,15 @@ def main(argv: list[str] | None = None) -> int:
     for name, ts in results.items():
         print(f"  {name:10s} median {statistics.median(ts):7.3f} s  min {min(ts):7.3f} s  "
               f"({len(ts)} runs: {', '.join(f'{t:.2f}' for t in ts)})")
-    if len(results) == 2:
-        a, b = results["fp32 eager"], results["fast path"]
-        pairs = [x / y for x, y in zip(a, b)]
-        print(f"  speed-up of the fast path: {statistics.median(a) / statistics.median(b):.2f}x "
-              f"(medians), {min(a) / min(b):.2f}x (minima), {statistics.median(pairs):.2f}x "
-              f"(median of {len(pairs)} interleaved pairs)")
+    for base_name, name, what in (("fp32 eager", "fast path", "the fast path"),
+                                  ("fast path", "fast compiled", "compiling it")):
+        if base_name in results and name in results:
+            a, b = results[base_name], results[name]
+            pairs = [x / y for x, y in zip(a, b)]
+            print(f"  speed-up of {what}: "
+                  f"{statistics.median(a) / statistics.median(b):.2f}x (medians), "
+                  f"{min(a) / min(b):.2f}x (minima), {statistics.median(pairs):.2f}x "
+                  f"(median of {len(pairs)} interleaved pairs)")
     if args.profile:
         print(_profile(fast, batch, args.rows))
     return 0

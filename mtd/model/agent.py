@@ -35,7 +35,7 @@ from torch.profiler import record_function
 from mtd.config import Config
 from mtd.model import checkpoint
 from mtd.model.batch import batch_to_tensors
-from mtd.model.behavior import imagine_and_losses
+from mtd.model.behavior import imagine_and_losses, imagine_step
 from mtd.model.nets import MLP, init_weights
 from mtd.model.policy import (ACT_SEED_OFFSET, VERSION_KEY, actor_side_state, build_actor,
                               load_actor_side, policy_step)
@@ -80,8 +80,11 @@ class Agent:
         for mod in (self.wm, self.actor, self.critic, self.slow_critic):
             mod.to(self.device)
         self.wm.set_channels_last(self.precision.channels_last)
+        self.imagine_step = None  # run.compile: the rollout's step as one compiled graph
         if cfg.run.compile:
             self.wm.compile()
+            # its batch, the number of starts, varies: recompiled once with a dynamic batch
+            self.imagine_step = torch.compile(imagine_step)
         o = cfg.optim
         self.model_opt = self._adam(self.wm.parameters(), o.model_lr)
         self.actor_opt = self._adam(self.actor.parameters(), o.actor_lr)
@@ -144,7 +147,8 @@ class Agent:
             sel = lambda x: x.detach().reshape(B * L, *x.shape[2:])[starts]  # noqa: E731
             actor_loss, critic_loss, mets = imagine_and_losses(
                 self.wm, self.actor, self.critic, self.slow_critic, sel(h), sel(z),
-                sel(data["task"]), sel(data["cont"]), cfg, self.generator, self.precision)
+                sel(data["task"]), sel(data["cont"]), cfg, self.generator, self.precision,
+                self.imagine_step)
             metrics.update(mets)
             with record_function("mtd/actor_critic_backward_step"):
                 metrics["actor_grad_norm"] = self._step("actor", actor_loss,

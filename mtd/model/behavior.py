@@ -28,20 +28,32 @@ from mtd.model.nets import MLP, PackedLinear, packable
 from mtd.model.rssm import sample_index, uniform
 from mtd.model.worldmodel import WorldModel
 
-__all__ = ["imagine", "imagine_and_losses"]
+__all__ = ["imagine", "imagine_and_losses", "imagine_step"]
+
+
+def imagine_step(rssm: nn.Module, policy: nn.Module, x: torch.Tensor, h: torch.Tensor,
+                 z: torch.Tensor, u: torch.Tensor, dtype: torch.dtype, loop: dict | None = None):
+    """One step of the rollout: the action sampled from ``policy`` at the state ``x``
+    (``[h, z, tau]``), then the prior's next ``(h, z)``; ``u`` (N, stoch + 1) uniforms.
+    Returns ``(action, h, z)``. What ``run.compile`` compiles into one graph."""
+    a = sample_index(policy(x), u[:, -1])
+    # the action input in the compute dtype, so that LayerNorm + ELU sees one dtype
+    h = rssm.transition(h, z, rssm.action_input(a).to(dtype), loop)
+    return a, h, rssm.sample(rssm.prior_logits(h), u[:, :-1], compact=True)
 
 
 @torch.no_grad()
 def imagine(wm: WorldModel, actor: nn.Module, h: torch.Tensor, z: torch.Tensor,
             task: torch.Tensor, horizon: int, generator: torch.Generator | None,
-            dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+            dtype: torch.dtype, step=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Prior rollout of ``horizon`` steps from ``(h, z)`` with actions from the actor.
 
     h (N, deter), z (N, zdim), task (N, K). Returns the states as actor/critic inputs
     ``[h, z, tau]`` (H+1, N, deter + zdim + K) in ``dtype`` (the compute dtype: what autocast
     would cast them to), the replay state at index 0, and the actions (H, N) int64, action t
     taken in state t. The recurrent state itself stays float32 between steps. Written into
-    one preallocated buffer: no concatenations, and the heads read it in place.
+    one preallocated buffer: no concatenations, and the heads read it in place. ``step``: a
+    compiled :func:`imagine_step` (``run.compile``) for each step, else the plain one.
     """
     rssm = wm.rssm
     N, D = h.shape
@@ -51,14 +63,14 @@ def imagine(wm: WorldModel, actor: nn.Module, h: torch.Tensor, z: torch.Tensor,
     inp[0, :, :D], inp[0, :, D:D + Z] = h, z
     noise = uniform((horizon, N, rssm.stoch + 1), generator, h.device)
     policy, loop = actor, None
-    if packable(inp) and isinstance(actor, MLP):  # weights packed once for all steps
+    if step is None and packable(inp) and isinstance(actor, MLP):  # weights packed once
         policy, loop = actor.packed(N), {"gru": PackedLinear(rssm.gru.linear, N)}
     actions = []
     for t in range(horizon):
-        a = sample_index(policy(inp[t]), noise[t, :, -1])
-        # the action input in the compute dtype, so that LayerNorm + ELU sees one dtype
-        h = rssm.transition(h, z, rssm.action_input(a).to(dtype), loop)
-        z = rssm.sample(rssm.prior_logits(h), noise[t, :, :-1], compact=True)
+        if step is not None:
+            a, h, z = step(rssm, policy, inp[t], h, z, noise[t], dtype)
+        else:
+            a, h, z = imagine_step(rssm, policy, inp[t], h, z, noise[t], dtype, loop)
         inp[t + 1, :, :D], inp[t + 1, :, D:D + Z] = h, z
         actions.append(a)
     return inp, torch.stack(actions)
@@ -67,11 +79,11 @@ def imagine(wm: WorldModel, actor: nn.Module, h: torch.Tensor, z: torch.Tensor,
 def imagine_and_losses(wm: WorldModel, actor: nn.Module, critic: nn.Module,
                        slow_critic: nn.Module, h: torch.Tensor, z: torch.Tensor,
                        task: torch.Tensor, cont: torch.Tensor, cfg: Config,
-                       generator: torch.Generator | None, precision):
+                       generator: torch.Generator | None, precision, step=None):
     """Imagination from N start states and the actor and critic losses.
 
     h (N, deter), z (N, zdim), task (N, K) label, cont (N,) real continue flag of the start;
-    ``precision`` a :class:`mtd.model.precision.Precision`. Returns
+    ``precision`` a :class:`mtd.model.precision.Precision`; ``step`` see :func:`imagine`. Returns
     ``(actor_loss, critic_loss, metrics)``.
     """
     b = cfg.behavior
@@ -79,7 +91,7 @@ def imagine_and_losses(wm: WorldModel, actor: nn.Module, critic: nn.Module,
     F = h.shape[1] + z.shape[1]
     with record_function("mtd/imagine"), torch.no_grad(), precision.autocast():
         inp, actions = imagine(wm, actor, h, z, task, H, generator,
-                               precision.dtype or torch.float32)
+                               precision.dtype or torch.float32, step)
         # the heads on [h, z] read the [h, z, tau] buffer whole (zero weights for tau)
         reward = wm.reward.on_prefix(inp, F).squeeze(-1).float()
         cont_prob = torch.sigmoid(wm.cont.on_prefix(inp, F).squeeze(-1).float())

@@ -21,7 +21,6 @@ Sampling inverts the categorical CDF in float32 at uniforms drawn up front from 
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from mtd.model import observe_loop
@@ -60,7 +59,10 @@ def sample_onehot(logits: torch.Tensor, u: torch.Tensor | None,
     """
     probs = torch.softmax(logits.float(), -1) if straight_through else None
     index = sample_index(logits, u, None if probs is None else probs.detach())
-    onehot = F.one_hot(index, logits.shape[-1]).to(torch.float32)
+    # one-hot as a comparison: the same 0/1 values as F.one_hot without its range check
+    # (two .item() calls per call on CPU) and traceable by torch.compile
+    classes = torch.arange(logits.shape[-1], device=index.device)
+    onehot = (index[..., None] == classes).to(torch.float32)
     if straight_through:
         onehot = onehot + probs - probs.detach()
     return onehot
@@ -162,16 +164,32 @@ class RSSM(nn.Module):
 
     # -- sequences -----------------------------------------------------------------------------
 
+    def observe_step(self, h: torch.Tensor, z: torch.Tensor, keep: torch.Tensor | None,
+                     a_in: torch.Tensor, post_in: torch.Tensor, noise: torch.Tensor | None,
+                     loop: dict | None = None):
+        """One step of the posterior loop: the state reset where ``keep`` (N, 1) is 0 (None:
+        no reset), the transition, the posterior and its straight-through sample. Returns
+        ``(h, z, logits)``. ``run.compile`` compiles it into one graph per step
+        (:meth:`mtd.model.worldmodel.WorldModel.compile`), always with ``keep`` (``x * 1`` is
+        ``x``) and without ``loop``."""
+        if keep is not None:
+            h, z = h * keep, z * keep
+        h = self.transition(h, z, a_in, loop)
+        lg = self.posterior_logits(h, post_in, loop)
+        return h, self.sample(lg, noise, straight_through=True), lg
+
     def observe(self, embed: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor,
-                task: torch.Tensor, noise: torch.Tensor):
+                task: torch.Tensor, noise: torch.Tensor, step=None):
         """Posterior states of a batch of sequences.
 
         embed (B, L, E), action (B, L) int64 (the action that led to step t), is_first (B, L)
         bool, task (B, L, K) float, noise (L, B, stoch) uniforms or None (the modes). The
         state starts at zero and is reset to zero (with the previous action) wherever
         ``is_first``. With autograd on, :mod:`mtd.model.observe_loop` computes the loop where
-        it applies (a CPU model with DreamerV2's LayerNorm and ELU); the PyTorch ops below
-        are the reference it is tested against.
+        it applies (a CPU model with DreamerV2's LayerNorm and ELU); elsewhere ``step``, a
+        compiled :meth:`observe_step` (``run.compile``), if given, runs every step after the
+        first; the PyTorch ops of :meth:`observe_step` are the reference both are tested
+        against.
         Returns h (B, L, deter), z (B, L, zdim) with straight-through gradients, and the
         posterior logits (B, L, stoch, classes).
         """
@@ -185,22 +203,26 @@ class RSSM(nn.Module):
             if observe_loop.applies(self, embed, dtype):  # the same loop, hand-differentiated
                 return observe_loop.observe(self, self.posterior_input(embed, task),
                                             self.action_input(action, keep), keep, noise, dtype)
-            loop = self.loop_linears(dtype)
+            if step is None:
+                loop = self.loop_linears(dtype)
+        else:
+            step = None  # compiled for training
         # Per-step views via unbind: its backward stacks the L gradients once, where indexing
         # [t] would add a zero-padded (L, B, hidden) gradient per step (O(L^2) traffic).
         post_in = self.posterior_input(embed, task).transpose(0, 1).unbind(0)  # L x (B, hidden)
         a_in = self.action_input(action, keep).transpose(0, 1).unbind(0)  # L x (B, hidden)
         keep_t = keep.transpose(0, 1)[..., None].unbind(0)  # L x (B, 1)
-        resets = is_first.any(0).tolist()  # steps where some window resets
+        # steps where some window resets (a host sync; the compiled step resets at every one)
+        resets = [True] * L if step is not None else is_first.any(0).tolist()
         noise = [None] * L if noise is None else noise.unbind(0)  # None: posterior modes
         h, z = self.initial(B, embed.device)
         hs, zs, logits = [], [], []
         for t in range(L):
-            if t > 0 and resets[t]:
-                h, z = h * keep_t[t], z * keep_t[t]
-            h = self.transition(h, z, a_in[t], loop)
-            lg = self.posterior_logits(h, post_in[t], loop)
-            z = self.sample(lg, noise[t], straight_through=True)
+            k = keep_t[t] if t > 0 and resets[t] else None
+            if step is not None and t > 0:  # step 0, from a state without gradient: eager
+                h, z, lg = step(h, z, k, a_in[t], post_in[t], noise[t])
+            else:
+                h, z, lg = self.observe_step(h, z, k, a_in[t], post_in[t], noise[t], loop)
             hs.append(h)
             zs.append(z)
             logits.append(lg)

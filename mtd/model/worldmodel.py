@@ -60,10 +60,13 @@ class WorldModel(nn.Module):
         self.compiled: dict = {}  # torch.compile'd training-path callables (run.compile)
 
     def compile(self) -> None:
-        """torch.compile the convolution stacks for the training path (fixed B*L shapes;
-        acting keeps the eager modules, whose batch sizes vary)."""
+        """torch.compile the training path's convolution stacks and the posterior loop's step
+        (fixed B*L and B shapes; acting keeps the eager modules, whose batch sizes vary). The
+        step runs where the fused CPU loop (:mod:`mtd.model.observe_loop`) does not apply:
+        on CUDA, one graph per step in place of ~88 PyTorch ops forward and backward."""
         self.compiled = {"encoder": torch.compile(self.encoder, dynamic=False),
-                         "decoder": torch.compile(self.decoder, dynamic=False)}
+                         "decoder": torch.compile(self.decoder, dynamic=False),
+                         "observe_step": torch.compile(self.rssm.observe_step, dynamic=False)}
 
     def set_channels_last(self, on: bool) -> None:
         self.channels_last = on
@@ -99,7 +102,8 @@ class WorldModel(nn.Module):
         # (mtd.model.fused); otherwise one float32 target serves both
         target = None if fused.images_fusable(image) else _target(image)
         embed = self.embed(image if target is None else target)  # (B, T, E)
-        h, z, post = self.rssm.observe(embed, action, data["is_first"], task, noise)
+        h, z, post = self.rssm.observe(embed, action, data["is_first"], task, noise,
+                                       step=self.compiled.get("observe_step"))
         prior = self.rssm.prior_logits(h)  # all steps at once
         feat = torch.cat([h, z], -1)  # float32 (B, T, F)
         flat = feat.reshape(B * T, -1)

@@ -386,13 +386,16 @@ def test_run_compile_compiles_the_recurrent_steps_and_matches_eager(monkeypatch,
     CPU loop does not apply, as on CUDA: turned off here) and the rollout's step run compiled
     (inductor, C++ on CPU, a fresh cache), without graph breaks, and two updates on batches
     with different numbers of imagination starts (the rollout's step recompiles once, with a
-    dynamic batch) give the eager float32 path's metrics and weights."""
+    dynamic batch; nothing else recompiles) give the eager float32 path's metrics and
+    weights."""
     from torch._dynamo.utils import counters
 
-    from mtd.model import observe_loop
+    from mtd.model import fused, observe_loop
 
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))
     monkeypatch.setattr(observe_loop, "enabled", lambda: False)
+    monkeypatch.setattr(fused, "_AVAILABLE", None)  # as in a fresh process: resolved lazily
+    monkeypatch.setattr(fused, "_NUMBA", None)
     torch._dynamo.reset()
     counters.clear()
     try:
@@ -400,6 +403,8 @@ def test_run_compile_compiles_the_recurrent_steps_and_matches_eager(monkeypatch,
         comp = _agent("run.precision=fp32", "run.compile=true")
         assert eager.imagine_step is None and not eager.wm.compiled
         assert set(comp.wm.compiled) == {"encoder", "decoder", "observe_step"}
+        # resolved before any tracing (bf16 graphs would guard on them and recompile)
+        assert fused._AVAILABLE is not None and fused._NUMBA is not None
         calls = {"observe": 0, "imagine": 0}
 
         def counted(name, fn):
@@ -415,7 +420,7 @@ def test_run_compile_compiles_the_recurrent_steps_and_matches_eager(monkeypatch,
             batch = _batch(seed)
             batch["mask"][0, : 4 * seed] = 0  # fewer starts in the second
             starts.append(batch["mask"].sum())
-            m0, m1 = eager.train_step(batch), comp.train_step(batch)
+            m1, m0 = comp.train_step(batch), eager.train_step(batch)
             assert m0.keys() == m1.keys()
             for k in m0:
                 assert m1[k] == pytest.approx(m0[k], rel=1e-4, abs=1e-5), k
@@ -423,7 +428,9 @@ def test_run_compile_compiles_the_recurrent_steps_and_matches_eager(monkeypatch,
         L, H = _batch()["action"].shape[1], eager.cfg.behavior.horizon
         assert calls == {"observe": 2 * (L - 1), "imagine": 2 * H}  # step 0 of a loop: eager
         assert not counters["graph_break"], dict(counters["graph_break"])
-        assert counters["stats"]["unique_graphs"] >= 4
+        # encoder, decoder, the loop's step, the rollout's step and its dynamic recompilation:
+        # nothing else recompiles
+        assert counters["stats"]["unique_graphs"] == 5, dict(counters["stats"])
         pe, pc = _params(eager), _params(comp)
         for k in pe:
             assert torch.allclose(pc[k], pe[k], rtol=1e-4, atol=1e-6), k

@@ -64,6 +64,10 @@ class WorldModel(nn.Module):
         (fixed B*L and B shapes; acting keeps the eager modules, whose batch sizes vary). The
         step runs where the fused CPU loop (:mod:`mtd.model.observe_loop`) does not apply:
         on CUDA, one graph per step in place of ~88 PyTorch ops forward and backward."""
+        # the process-wide kernel flags, resolved lazily, first: traced while unset, they would
+        # cost each compiled graph a recompilation at its second call (dynamo guards on them)
+        fused.numba_available()
+        fused.fused_available()
         self.compiled = {"encoder": torch.compile(self.encoder, dynamic=False),
                          "decoder": torch.compile(self.decoder, dynamic=False),
                          "observe_step": torch.compile(self.rssm.observe_step, dynamic=False)}

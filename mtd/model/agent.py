@@ -140,11 +140,15 @@ class Agent:
             model_loss, metrics, (h, z) = self.wm.loss(data, noise, cfg)
         with record_function("mtd/world_model_backward_step"):
             metrics["model_grad_norm"] = self._step("model", model_loss, self.wm.parameters())
-        starts = data["mask"].reshape(-1) > 0
-        n = int(starts.sum())
+        # the unmasked states' rows, found once: one host synchronisation on a GPU (a boolean
+        # index per selection would be four)
+        starts = torch.nonzero(data["mask"].reshape(-1) > 0).squeeze(1)
+        n = starts.numel()
         metrics["imag_starts"] = torch.tensor(float(n))
         if n > 0:
-            sel = lambda x: x.detach().reshape(B * L, *x.shape[2:])[starts]  # noqa: E731
+            def sel(x):
+                return x.detach().reshape(B * L, *x.shape[2:]).index_select(0, starts)
+
             actor_loss, critic_loss, mets = imagine_and_losses(
                 self.wm, self.actor, self.critic, self.slow_critic, sel(h), sel(z),
                 sel(data["task"]), sel(data["cont"]), cfg, self.generator, self.precision,

@@ -193,8 +193,9 @@ def main(argv: list[str] | None = None) -> int:
     results = _time(agents, batch, repeats, args.warmup)
     print(f"seconds per full update (world model + actor + critic); 1-min load average "
           f"{load0:.2f} before, {os.getloadavg()[0]:.2f} after:")
+    width = max(len(name) for name in results)
     for name, ts in results.items():
-        print(f"  {name:10s} median {statistics.median(ts):7.3f} s  min {min(ts):7.3f} s  "
+        print(f"  {name:{width}s} median {statistics.median(ts):7.3f} s  min {min(ts):7.3f} s  "
               f"({len(ts)} runs: {', '.join(f'{t:.2f}' for t in ts)})")
     for base_name, name, what in (("fp32 eager", "fast path", "the fast path"),
                                   ("fast path", "fast compiled", "compiling it")):

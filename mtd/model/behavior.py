@@ -66,11 +66,9 @@ def imagine(wm: WorldModel, actor: nn.Module, h: torch.Tensor, z: torch.Tensor,
     if step is None and packable(inp) and isinstance(actor, MLP):  # weights packed once
         policy, loop = actor.packed(N), {"gru": PackedLinear(rssm.gru.linear, N)}
     actions = []
+    step = imagine_step if step is None else step  # compiled: loop is None (nothing packed)
     for t in range(horizon):
-        if step is not None:
-            a, h, z = step(rssm, policy, inp[t], h, z, noise[t], dtype)
-        else:
-            a, h, z = imagine_step(rssm, policy, inp[t], h, z, noise[t], dtype, loop)
+        a, h, z = step(rssm, policy, inp[t], h, z, noise[t], dtype, loop)
         inp[t + 1, :, :D], inp[t + 1, :, D:D + Z] = h, z
         actions.append(a)
     return inp, torch.stack(actions)

@@ -26,7 +26,7 @@ optim:
   model_lr: 1.0e-4
   actor_lr: 1.0e-4
   critic_lr: 1.0e-4
-  eps: 1.0e-5
+  eps: 1.0e-5          # TensorFlow's "epsilon hat", as DreamerV2 (mtd.model.agent.tf_adam_eps)
   grad_clip: 100.0
   weight_decay: 1.0e-6
 behavior:

@@ -90,7 +90,7 @@ class OptimConfig:
     model_lr: float = 1e-4
     actor_lr: float = 1e-4
     critic_lr: float = 1e-4
-    eps: float = 1e-5
+    eps: float = 1e-5  # TensorFlow's "epsilon hat" (mtd.model.agent.tf_adam_eps)
     grad_clip: float = 100.0
     weight_decay: float = 1e-6
 

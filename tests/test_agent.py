@@ -117,6 +117,63 @@ def test_images_at_padding_steps_do_not_change_the_update():
     assert _same_params(a1, a2)
 
 
+def test_every_loss_term_is_a_mean_over_the_real_steps():
+    # the task-dependent terms are sums over unmasked steps divided by the number of real
+    # steps (the image and KL terms' count), so they add up over disjoint masks; divided by
+    # sum(mask) each they would be averages and would not
+    b = _batch()
+    agent = _agent()
+    first, second = ({k: v.copy() for k, v in b.items()} for _ in range(2))
+    first["mask"][4:] = 0
+    second["mask"][:4] = 0
+    assert first["mask"].sum() > 0 and second["mask"].sum() > 0
+    none = {k: v.copy() for k, v in b.items()}
+    none["mask"][:] = 0
+    m, m1, m2, m0 = (agent.loss_metrics(x) for x in (b, first, second, none))
+    for k in ("reward_loss", "cont_loss", "task_loss"):
+        assert m0[k] == 0.0, k
+        assert m1[k] > 0 and m2[k] > 0, k
+        assert m1[k] + m2[k] == pytest.approx(m[k], rel=1e-5), k
+    # the mask moves nothing else
+    assert m1["image_loss"] == m["image_loss"] and m1["kl_loss"] == m["kl_loss"]
+
+
+def test_adam_uses_tensorflows_epsilon(tmp_path):
+    from mtd.model.agent import tf_adam_eps
+
+    # TensorFlow's update rule written out against PyTorch's AdamW with tf_adam_eps
+    g = torch.Generator().manual_seed(0)
+    w0 = torch.randn(64, generator=g, dtype=torch.float64)
+    p = torch.nn.Parameter(w0.clone())
+    opt = torch.optim.AdamW([p], lr=1e-2, eps=1e-5, weight_decay=0.0)
+    m = torch.zeros_like(w0)
+    v = torch.zeros_like(w0)
+    x = w0.clone()
+    for t in range(1, 40):
+        grad = torch.randn(64, generator=g, dtype=torch.float64) * 1e-4  # eps matters here
+        p.grad = grad.clone()
+        opt.param_groups[0]["eps"] = tf_adam_eps(1e-5, 0.999, t)
+        opt.step()
+        m, v = 0.9 * m + 0.1 * grad, 0.999 * v + 0.001 * grad * grad
+        x = x - 1e-2 * (1 - 0.999 ** t) ** 0.5 / (1 - 0.9 ** t) * m / (v.sqrt() + 1e-5)
+    assert (p.detach() - x).abs().max() < 1e-12 < (x - w0).abs().max()
+    assert tf_adam_eps(1e-5, 0.999, 1) == pytest.approx(1e-5 / 0.001 ** 0.5)
+    # the agent sets it before every step of each optimiser, and counts on after a load
+    agent = _agent()
+    eps, beta2 = agent.cfg.optim.eps, agent.model_opt.param_groups[0]["betas"][1]
+    for _ in range(2):
+        agent.train_step(_batch())
+    for name, opt in agent.optimizers.items():
+        assert agent.optimizer_steps(name) == 2, name
+        assert opt.param_groups[0]["eps"] == tf_adam_eps(eps, beta2, 2), name
+    agent.save(tmp_path / "a.mtd")
+    other = _agent(seed=4)
+    other.train_step(_batch())
+    other.load(tmp_path / "a.mtd")
+    other.train_step(_batch())
+    assert other.model_opt.param_groups[0]["eps"] == tf_adam_eps(eps, beta2, 3)
+
+
 def test_task_head_learns_the_label_on_a_fixed_batch():
     agent = _agent("loss.task_scale=10")
     b = _batch(seed=1)

@@ -15,7 +15,10 @@ at the value before the increment, is a multiple of N).
 Optimisers: Adam (lr, eps 1e-5) with DreamerV2's decoupled weight decay ``w <- (1 - wd) w``
 before every step, *not* scaled by the learning rate (``torch.optim.AdamW`` with
 ``weight_decay = wd / lr`` is exactly that), after clipping the global gradient norm to
-``optim.grad_clip``.
+``optim.grad_clip``. ``optim.eps`` is TensorFlow's (DreamerV2 uses ``tf.optimizers.Adam``):
+"epsilon hat", added to the *uncorrected* ``sqrt(v)``; PyTorch adds its eps to the
+bias-corrected one, so step t runs with ``eps / sqrt(1 - beta2^t)`` (:func:`tf_adam_eps`),
+the same update to rounding.
 
 All randomness comes from the agent's own generators (one for training, one for acting), so
 two agents built with the same seed behave identically and a checkpoint restores the exact
@@ -46,6 +49,14 @@ from mtd.model.worldmodel import WorldModel
 __all__ = ["Agent"]
 
 TRAIN_SEED_OFFSET = 1
+
+
+def tf_adam_eps(eps: float, beta2: float, t: int) -> float:
+    """PyTorch's Adam eps for step ``t`` (1, 2, ...) that makes its update TensorFlow's with
+    epsilon ``eps``: TF steps ``lr sqrt(1 - b2^t) / (1 - b1^t) m / (sqrt(v) + eps)``, which is
+    PyTorch's ``lr / (1 - b1^t) m / (sqrt(v) / sqrt(1 - b2^t) + eps')`` with
+    ``eps' = eps / sqrt(1 - b2^t)`` (~32 eps at t = 1, ~3.2 eps at t = 100, -> eps)."""
+    return eps / (1.0 - beta2 ** t) ** 0.5
 
 
 class Agent:
@@ -95,6 +106,7 @@ class Agent:
         self.generator = torch.Generator(self.device).manual_seed(seed + TRAIN_SEED_OFFSET)
         self.act_generator = torch.Generator("cpu").manual_seed(seed + ACT_SEED_OFFSET)
         self.updates = 0
+        self._opt_steps: dict[str, int] = {}  # Adam's t per optimiser (see tf_adam_eps)
 
     def _adam(self, params, lr: float) -> torch.optim.Optimizer:
         o = self.cfg.optim
@@ -106,6 +118,12 @@ class Agent:
 
     # -- training ------------------------------------------------------------------------------
 
+    def optimizer_steps(self, name: str) -> int:
+        """Steps optimiser ``name`` has taken (Adam's ``t``), from its state (0 before any)."""
+        state = self.optimizers[name].state
+        steps = [s["step"] for s in state.values() if "step" in s]
+        return int(steps[0]) if steps else 0
+
     @property
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"model": self.model_opt, "actor": self.actor_opt, "critic": self.critic_opt}
@@ -113,6 +131,12 @@ class Agent:
     def _step(self, name: str, loss: torch.Tensor, params) -> torch.Tensor:
         opt = self.optimizers[name]
         scaler = self.scalers[name] if self.scalers else None
+        t = self._opt_steps.get(name)
+        if t is None:  # once per optimiser and process (a GPU sync), then counted here
+            t = self.optimizer_steps(name)
+        self._opt_steps[name] = t + 1
+        for group in opt.param_groups:
+            group["eps"] = tf_adam_eps(self.cfg.optim.eps, group["betas"][1], t + 1)
         opt.zero_grad(set_to_none=True)
         if scaler is not None:
             scaler.scale(loss).backward()
@@ -218,3 +242,4 @@ class Agent:
     def load(self, path) -> None:
         """Restores a checkpoint of :meth:`save`; FileNotFoundError / ValueError name the path."""
         checkpoint.load(self, path)
+        self._opt_steps = {}  # Adam's t is read again from the restored optimiser state

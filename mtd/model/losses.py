@@ -28,13 +28,19 @@ __all__ = [
 ]
 
 
-def masked_mean(value: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """``sum(weight * value) / max(sum(weight), 1)``: value, weight (...) -> ().
+def masked_mean(value: torch.Tensor, weight: torch.Tensor,
+                per: torch.Tensor | None = None) -> torch.Tensor:
+    """``sum(weight * value) / max(sum(per), 1)``: value, weight, per (...) -> ().
 
-    A weight of 0 removes a step exactly (its value, even a large one, never enters).
+    ``per`` (default: ``weight``) says what the sum is a mean over: the world model's
+    task-dependent terms are weighted by ``mask`` but averaged over the real steps
+    (``valid``), like the image and KL terms, so that every term of the loss is a sum over
+    the same steps divided by the same count. A weight of 0 removes a step exactly (its
+    value, even a large one, never enters).
     """
     value, weight = value.float(), weight.float()
-    return torch.where(weight > 0, value, 0.0).mul(weight).sum() / weight.sum().clamp(min=1.0)
+    count = (weight if per is None else per.float()).sum().clamp(min=1.0)
+    return torch.where(weight > 0, value, 0.0).mul(weight).sum() / count
 
 
 def image_nll(mean: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -127,9 +127,11 @@ class WorldModel(nn.Module):
         kl_loss, kl = L.kl_balance(post, prior, valid, cfg.loss.kl_balance, cfg.loss.kl_free)
         terms = {
             "image": L.masked_mean(image_nll, valid),
-            "reward": L.masked_mean(reward_nll, mask),
-            "cont": L.masked_mean(cont_nll, mask),
-            "task": L.masked_mean(task_nll, mask),
+            # weight 0 after the label's first task-terminal step, and the same mean over
+            # the real steps as the image and KL terms (the paper's sum over t)
+            "reward": L.masked_mean(reward_nll, mask, valid),
+            "cont": L.masked_mean(cont_nll, mask, valid),
+            "task": L.masked_mean(task_nll, mask, valid),
             "kl": kl_loss,
         }
         lc = cfg.loss

@@ -119,6 +119,11 @@ def train(cfg: Config, strategy, steps: int, seed: int = 0, agent=None,
 
     ``strategy`` is a relabel strategy (name, ``+`` spec or frozenset). ``on_episode(finished,
     env_step)`` and ``on_update(updates, metrics)`` are optional hooks for logging.
+
+    Steps are counted in whole batched steps (``run.envs_per_actor`` env steps each), so
+    ``steps`` and ``replay.prefill`` round up to a multiple of it. After the prefill the
+    loop keeps ``(env_steps - prefill) // train_every`` updates done; until the first
+    episode has finished there is nothing to sample, and the updates owed by then run at once.
     """
     from mtd.replay import ReplayShard, parse_strategy
 

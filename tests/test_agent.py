@@ -117,6 +117,21 @@ def test_images_at_padding_steps_do_not_change_the_update():
     assert _same_params(a1, a2)
 
 
+def test_images_at_masked_real_steps_still_train_the_image_and_kl_terms():
+    # design section 6: masked steps keep weight 1 on the image and KL terms while they are
+    # real observations; only the task-dependent terms drop them
+    b = _batch()
+    masked_real = (b["mask"] == 0) & (b["valid"] == 1)
+    assert masked_real.any()
+    changed = {k: v.copy() for k, v in b.items()}
+    changed["image"][masked_real] = 255 - changed["image"][masked_real]
+    agent = _agent()
+    m1, m2 = agent.loss_metrics(b), agent.loss_metrics(changed)
+    assert m1["image_loss"] != m2["image_loss"] and m1["kl_loss"] != m2["kl_loss"]
+    for k in ("reward_loss", "cont_loss", "task_loss", "task_accuracy"):
+        assert m1[k] == m2[k], k  # later steps of those windows are masked as well
+
+
 def test_every_loss_term_is_a_mean_over_the_real_steps():
     # the task-dependent terms are sums over unmasked steps divided by the number of real
     # steps (the image and KL terms' count), so they add up over disjoint masks; divided by
@@ -172,6 +187,45 @@ def test_adam_uses_tensorflows_epsilon(tmp_path):
     other.load(tmp_path / "a.mtd")
     other.train_step(_batch())
     assert other.model_opt.param_groups[0]["eps"] == tf_adam_eps(eps, beta2, 3)
+
+
+def test_imagination_bootstraps_from_the_slow_critic_and_the_real_continue(monkeypatch):
+    from mtd.model import behavior
+    from mtd.model import losses as L
+
+    agent = _agent("behavior.horizon=4")
+    agent.train_step(_batch())
+    with torch.no_grad():  # make the critic differ from its slow copy
+        for q in agent.critic.parameters():
+            q.add_(0.5)
+    seen = {}
+    real_imagine, real_return = behavior.imagine, L.lambda_return
+
+    def imagine(*args, **kw):
+        seen["inp"], seen["actions"] = real_imagine(*args, **kw)
+        return seen["inp"], seen["actions"]
+
+    def lambda_return(reward, value, discount, bootstrap, lambda_):
+        seen.update(reward=reward, value=value, discount=discount, bootstrap=bootstrap)
+        return real_return(reward, value, discount, bootstrap, lambda_)
+
+    monkeypatch.setattr(behavior, "imagine", imagine)
+    monkeypatch.setattr(L, "lambda_return", lambda_return)
+    b = _batch(seed=3)
+    b["cont"][b["mask"] > 0] = np.random.default_rng(0).integers(0, 2, int(b["mask"].sum()))
+    agent.train_step(b)
+    inp, gamma = seen["inp"], agent.cfg.behavior.discount
+    assert inp.shape[0] == 5 and seen["discount"].shape[0] == 4
+    with torch.no_grad():
+        slow = agent.slow_critic(inp).squeeze(-1).float()
+        online = agent.critic(inp).squeeze(-1).float()
+    torch.testing.assert_close(seen["bootstrap"], slow[-1])
+    torch.testing.assert_close(seen["value"], slow[:-1])
+    assert not torch.allclose(seen["bootstrap"], online[-1])
+    cont = torch.as_tensor(b["cont"][b["mask"] > 0])  # the starts in batch order
+    assert set(cont.tolist()) == {0.0, 1.0}
+    assert torch.equal(seen["discount"][0], gamma * cont)  # the replay state's real flag
+    assert ((seen["discount"][1:] > 0) & (seen["discount"][1:] < gamma)).all()
 
 
 def test_task_head_learns_the_label_on_a_fixed_batch():
@@ -230,16 +284,19 @@ def test_checkpoint_round_trip_is_bit_exact(tmp_path):
     assert [p.name for p in path.parent.iterdir()] == ["agent.mtd"]  # no temp file left
     np.random.seed(123)
     ma = a.train_step(b2)
-    acts_a, _ = a.policy(_obs(np.random.default_rng(0), 2, [True, True]), None)
+    obs = _obs(np.random.default_rng(0), 16, [True] * 16)
+    acts_a, state_a = a.policy(obs, None)
     other = _agent(seed=7)  # different init and generators, all replaced by load
     other.load(path)
     assert other.updates == 1
     np.random.seed(999)
     mb = other.train_step(b2)
-    acts_b, _ = other.policy(_obs(np.random.default_rng(0), 2, [True, True]), None)
+    acts_b, state_b = other.policy(obs, None)
     assert ma == mb
     assert _same_params(a, other)
-    assert np.array_equal(acts_a, acts_b)
+    # sampled acting from the restored acting generator: 16 actions and latents
+    assert np.array_equal(acts_a, acts_b) and len(set(acts_a.tolist())) > 1
+    assert all(torch.equal(state_a[k], state_b[k]) for k in state_a)
     for oa, ob in zip(a.optimizers.values(), other.optimizers.values()):
         for sa, sb in zip(oa.state.values(), ob.state.values()):
             assert all(torch.equal(sa[k], sb[k]) for k in sa)
@@ -327,6 +384,62 @@ def test_policy_matches_agent_policy_given_the_same_weights(precision, fused_nor
     assert bool(fused_calls) == fused_norm
 
 
+def test_sampled_actions_follow_the_actor_and_greedy_ones_are_its_mode():
+    agent = _agent(seed=2)
+    with torch.no_grad():  # a peaked, far from uniform actor
+        last = [m for m in agent.actor.modules() if isinstance(m, torch.nn.Linear)][-1]
+        last.weight.mul_(40.0)
+    n = 4000
+    one = _obs(np.random.default_rng(0), 1, [True])
+    obs = {k: np.repeat(v, n, axis=0) for k, v in one.items()}  # one observation, n envs
+    task = torch.as_tensor(obs["task"])
+    for greedy in (False, True):
+        acts, state = agent.policy(obs, None, greedy=greedy)
+        with torch.no_grad():
+            logits = agent.actor(torch.cat([state["deter"], state["stoch"], task], -1))
+        if greedy:
+            assert np.array_equal(acts, logits.argmax(-1).numpy())
+            assert len(set(acts.tolist())) == 1  # the same observation, the same modes
+            continue
+        # each env samples its own latent and then its action from pi(. | h, z, tau)
+        probs = torch.softmax(logits.double(), -1).mean(0).numpy()
+        freq = np.bincount(acts, minlength=A) / n
+        assert probs.max() < 0.95 and (probs > 0.02).sum() >= 2, probs
+        assert np.abs(freq - probs).max() < 4 * np.sqrt(0.25 / n), (freq, probs)
+        assert len(np.unique(state["stoch"].numpy(), axis=0)) > 1  # the latents are sampled
+
+
+def test_sampling_and_log_probabilities_run_in_float32_under_bf16(monkeypatch):
+    if not cpu_has_bf16():
+        pytest.skip("no bf16 matrix instructions on this CPU")
+    from torch.overrides import TorchFunctionMode
+
+    from mtd.model import observe_loop
+
+    watched = {torch.softmax: "softmax", torch.log_softmax: "log_softmax",
+               torch.searchsorted: "searchsorted", torch.sigmoid: "sigmoid",
+               torch.Tensor.cumsum: "cumsum",
+               torch.nn.functional.binary_cross_entropy_with_logits: "bce"}
+    calls = []
+
+    class Watch(TorchFunctionMode):
+        def __torch_function__(self, func, types, args=(), kwargs=None):
+            if func in watched:
+                calls.append((watched[func], args[0].dtype))
+            return func(*args, **(kwargs or {}))
+
+    agent = _agent("run.precision=bf16")
+    assert agent.precision.dtype == torch.bfloat16
+    for fused_loop in (True, False):  # the reference loop samples with PyTorch ops
+        monkeypatch.setattr(observe_loop, "_ENABLED", fused_loop)
+        with Watch():
+            agent.train_step(_batch())
+            agent.policy(_obs(np.random.default_rng(0), 3, [True] * 3), None)
+    names = {name for name, _ in calls}
+    assert {"log_softmax", "softmax", "searchsorted", "cumsum", "sigmoid", "bce"} <= names
+    assert {dtype for _, dtype in calls} == {torch.float32}, sorted(set(calls), key=str)
+
+
 def test_is_first_resets_the_latent_and_previous_action():
     agent = _agent()
     agent.train_step(_batch())
@@ -404,7 +517,12 @@ def test_learner_benchmark_runs(capsys):
     assert learner.main(["--config", "test", "--repeats", "1", "--warmup", "0",
                          "--threads", "0", "--tasks", "3", "--actions", "4"]) == 0
     out = capsys.readouterr().out
-    assert "fp32 eager" in out and "fast path" in out and "loss agreement" in out
+    import re
+
+    for mode in ("fp32 eager", "fast path"):
+        assert re.search(rf"^  {mode}\s+median\s+\d+\.\d+ s  min\s+\d+\.\d+ s", out, re.M), mode
+    assert re.search(r"speed-up of the fast path: \d+\.\d+x \(medians\)", out)
+    assert "loss agreement" in out
     assert "gradient agreement" in out and "LayerNorm weights and biases" in out
     assert "machine:" in out
 

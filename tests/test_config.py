@@ -103,6 +103,15 @@ def test_file_errors(tmp_path):
     bad.write_text("model: 3\n")
     with pytest.raises(ConfigError, match="section 'model' must be a mapping"):
         load_config(bad)
+    # wrongly typed values in a file: named like overrides' (YAML gives them typed)
+    for text, match in (("model:\n  deter: abc\n", r"'model.deter' expects int, got 'abc'"),
+                        ("model:\n  deter: 1.5\n", r"'model.deter' expects int"),
+                        ("run:\n  compile: 3\n", r"'run.compile' expects bool"),
+                        ("env:\n  size: [64]\n", r"'env.size' expects"),
+                        ("run:\n  precision: fp8\n", r"'run.precision' must be one of")):
+        bad.write_text(text)
+        with pytest.raises(ConfigError, match=match):
+            load_config(bad)
 
 
 def test_base_presets(tmp_path):

@@ -5,6 +5,13 @@ model on :class:`mtd.envs.TinyMultiTask`: 4 "touch object j" tasks in a 3 x 3 ro
 episodes), fixed seed. The trained policy's assigned-task success (mean over tasks of the
 Assigned rates of :mod:`mtd.metrics`) must be at least twice a random policy's and at least
 30 points above it, both measured here on the same evaluation episodes.
+
+In this room a task-blind fixed path (up, left, right, right, down, down, left, left) touches
+all four corner objects in 8 of the 10 steps and scores 100 % on that metric, since a task is
+only reassigned once completed. So the test also shows that the policy acts on its task
+input: fed the one-hot of another task (rotated by one), the trained policy must do at least
+30 points worse (measured 2026-12-13: 86.5 % with the true label, 32.1 % rotated, random
+29.5 %).
 """
 
 import numpy as np
@@ -28,4 +35,10 @@ def test_mt_dreamer_learns_the_tiny_world(one_thread):
     assert 10 < r < 40  # the random policy succeeds sometimes, far from always
     assert t >= 2 * r and t >= r + 30, (t, r)
     assert result.last_metrics["task_accuracy"] > 0.9  # the latent carries the task
+
+    def wrong_task(obs, state, **kw):  # the same envs, the policy told another task
+        return agent.policy({**obs, "task": np.roll(obs["task"], 1, -1)}, state, **kw)
+
+    blind = float(np.mean(evaluate(cfg, wrong_task, episodes=300, seed=999)["assigned_rates"]))
+    assert blind <= t - 30, (blind, t)
     assert trained["assigned_score"] > random["assigned_score"]

@@ -116,11 +116,14 @@ def test_posterior_depends_on_task_prior_does_not():
     noise = uniform((7, 3, 4), torch.Generator().manual_seed(1))
     with torch.no_grad():
         h1, _, post1 = r.observe(embed, action, first, task, noise)
+        prior1 = r.prior_logits(h1)
         h2, _, post2 = r.observe(embed, action, first, other, noise)
         # the posterior at the first step sees the same h (zero state) but another task
         assert not torch.allclose(post1[:, 0], post2[:, 0])
-        # the prior is a function of h alone: same h, same prior, whatever the task
-        torch.testing.assert_close(r.prior_logits(h1[:, 0]), r.prior_logits(h2[:, 0]))
+        # the task reaches h only through the posterior's z: h differs from step 1 on
+        assert torch.equal(h1[:, 0], h2[:, 0]) and not torch.allclose(h1[:, 1:], h2[:, 1:])
+        # the prior is a function of h alone: nothing of the last observe's task stays behind
+        assert torch.equal(r.prior_logits(h1), prior1)
     import inspect
     assert list(inspect.signature(r.prior_logits).parameters) == ["h"]
     assert r.post_task.in_features == 3  # the posterior's task input

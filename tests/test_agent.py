@@ -71,6 +71,11 @@ def test_train_step_metrics_and_update():
     assert all(isinstance(v, float) and np.isfinite(v) for v in m.values())
     assert m["imag_starts"] == _batch()["mask"].sum()  # every unmasked state starts
     assert 0 < m["actor_entropy"] <= np.log(A) + 1e-5
+    assert 0 <= m["task_accuracy"] <= 1 and m["kl"] >= 0 and m["image_loss"] > 0
+    assert all(m[k] > 0 for k in ("model_grad_norm", "actor_grad_norm", "critic_grad_norm"))
+    # the total is the scaled sum of its terms (all scales 1 in the test preset)
+    terms = ("image_loss", "reward_loss", "cont_loss", "task_loss", "kl_loss")
+    assert m["model_loss"] == pytest.approx(sum(m[k] for k in terms), rel=1e-6)
     assert agent.updates == 1
     after = _params(agent)
     for prefix in ("wm.encoder", "wm.rssm.gru", "wm.decoder", "wm.task", "actor.", "critic."):

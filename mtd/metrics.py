@@ -3,9 +3,12 @@
 * Success rate of task j: percent of episodes in which j was completed at least once.
 * Crafter score: ``exp(mean_j ln(1 + s_j)) - 1`` with s_j in percent, over all K tasks.
 * Overall score: the Crafter score of the success rates over all episodes.
-* Assigned score: per task, among the episodes in which j was assigned at some point, the percent
-  in which j was completed while assigned (the completing action was taken under assignment j);
-  then the Crafter score of those rates. A task never assigned in any episode has rate 0.
+* Assigned score: per task, among the episodes in which j was assigned at some point (some
+  action was taken under assignment j), the percent in which j was completed while assigned
+  (the completing action was taken under assignment j); then the Crafter score of those rates.
+  A task never assigned in any episode has rate 0. An assignment seen only in an episode's
+  last entry (made by the step that ended it, e.g. a completion on the step of death) had no
+  action taken under it and does not count.
 
 Everything in the project that reports a score goes through these functions.
 """
@@ -33,17 +36,18 @@ def episode_summary(record: Mapping[str, np.ndarray]) -> dict[str, np.ndarray | 
     """Per-task outcome of one episode record.
 
     Returns K-length bool arrays ``completed`` (at least once), ``assigned`` (assigned at some
-    entry) and ``completed_while_assigned`` (completed on a transition whose action was taken
-    under that assignment, i.e. ``task_completed[s, j]`` with ``assigned[s - 1] == j``), plus
+    entry that has an action, i.e. all but the last) and ``completed_while_assigned``
+    (completed on a transition whose action was taken under that assignment, i.e.
+    ``task_completed[s, j]`` with ``assigned[s - 1] == j``), plus
     ``length`` (env steps) and ``reward`` (sum of the assigned-task rewards, the scalar reward
     the env returned).
     """
     completed_steps = np.asarray(record["task_completed"], bool)
     assigned = np.asarray(record["assigned"]).astype(np.int64)
     n, k = completed_steps.shape
-    was_assigned = np.zeros(k, bool)
-    was_assigned[assigned] = True
     acted_under = assigned[:-1]  # the assignment under which the action into s+1 was taken
+    was_assigned = np.zeros(k, bool)
+    was_assigned[acted_under] = True  # not the last entry's: no action was taken under it
     into = completed_steps[1:]
     while_assigned = np.zeros(k, bool)
     if n > 1:

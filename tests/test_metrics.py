@@ -63,7 +63,8 @@ def test_episode_summary():
     rec = make_record([0, 0, 2, 2, 2, 3], {2: [0], 3: [1], 5: [2]})
     s = metrics.episode_summary(rec)
     assert s["completed"].tolist() == [True, True, True, False]
-    assert s["assigned"].tolist() == [True, False, True, True]
+    # task 3, assigned by the last step, had no action taken under it: not assigned
+    assert s["assigned"].tolist() == [True, False, True, False]
     assert s["completed_while_assigned"].tolist() == [True, False, True, False]
     assert s["length"] == 5
     assert s["reward"] == pytest.approx(2.0)  # tasks 0 and 2 rewarded under their assignment
@@ -81,7 +82,7 @@ def test_completion_on_reassignment_step_counts_for_old_assignment():
 
 def test_scores_overall_and_assigned():
     eps = [
-        make_record([0, 0, 1], {2: [0]}),     # 0 completed while assigned; 1 assigned
+        make_record([0, 0, 1], {2: [0]}),     # 0 completed while assigned; 1 only at the end
         make_record([0, 0, 0], {1: [1]}),     # 0 assigned not completed; 1 completed unassigned
         make_record([1, 1, 1], {2: [1]}),     # 1 completed while assigned
         make_record([2, 2, 2], {}),           # 2 assigned, nothing
@@ -89,9 +90,10 @@ def test_scores_overall_and_assigned():
     out = metrics.scores(metrics.episode_summary(r) for r in eps)
     assert out["episodes"] == 4
     np.testing.assert_allclose(out["overall_rates"], [25, 50, 0, 0])
-    assert out["assigned_counts"].tolist() == [2, 2, 1, 0]
-    np.testing.assert_allclose(out["assigned_rates"], [50, 50, 0, 0])
+    # task 1's assignment in the first episode's last entry had no action under it
+    assert out["assigned_counts"].tolist() == [2, 1, 1, 0]
+    np.testing.assert_allclose(out["assigned_rates"], [50, 100, 0, 0])
     assert out["overall_score"] == pytest.approx(metrics.crafter_score([25, 50, 0, 0]))
-    assert out["assigned_score"] == pytest.approx(metrics.crafter_score([50, 50, 0, 0]))
+    assert out["assigned_score"] == pytest.approx(metrics.crafter_score([50, 100, 0, 0]))
     with pytest.raises(ValueError, match="at least one"):
         metrics.scores([])

@@ -143,6 +143,30 @@ def test_observe_resets_state_at_is_first():
     torch.testing.assert_close(post[1:2, 3:], post2)
 
 
+@pytest.mark.parametrize("fused_loop", [False, True])
+def test_every_window_starts_with_a_zero_state_and_action(fused_loop, monkeypatch):
+    # DreamerV2 marks is_first[0] of every sampled sequence: a window from inside an episode
+    # (is_first[0] False) starts like an episode start, its stored previous action unused
+    monkeypatch.setattr(observe_loop, "_ENABLED", fused_loop)
+    r = _rssm()
+    embed, action, first, task = _inputs()
+    noise = uniform((7, 3, 4), torch.Generator().manual_seed(1))
+    inside = first.clone()
+    inside[:, 0] = False
+    other = action.clone()
+    other[:, 0] = (action[:, 0] + 1) % 6
+    embed.requires_grad_(True)  # autograd on: the fused loop where it applies
+    h1, z1, p1 = r.observe(embed, action, first, task, noise)
+    h2, z2, p2 = r.observe(embed, other, inside, task, noise)
+    for a, b in ((h1, h2), (z1, z2), (p1, p2)):
+        assert torch.equal(a.detach(), b.detach())
+    # later actions still matter: action[t] led to step t
+    other[:, 1] = (action[:, 1] + 1) % 6
+    h3, _, _ = r.observe(embed, other, inside, task, noise)
+    assert torch.equal(h3[:, 0].detach(), h1[:, 0].detach())
+    assert not torch.allclose(h3[:, 1].detach(), h1[:, 1].detach())
+
+
 def test_deferred_linear_gives_the_same_gradients_as_autograd(monkeypatch):
     # the reference loop of PyTorch ops (the fused loop is tested in test_observe_loop.py)
     monkeypatch.setattr(observe_loop, "_ENABLED", False)

@@ -185,16 +185,19 @@ class RSSM(nn.Module):
         embed (B, L, E), action (B, L) int64 (the action that led to step t), is_first (B, L)
         bool, task (B, L, K) float, noise (L, B, stoch) uniforms or None (the modes). The
         state starts at zero and is reset to zero (with the previous action) wherever
-        ``is_first``. With autograd on, :mod:`mtd.model.observe_loop` computes the loop where
-        it applies (a CPU model with DreamerV2's LayerNorm and ELU); elsewhere ``step``, a
-        compiled :meth:`observe_step` (``run.compile``), if given, runs every step after the
-        first; the PyTorch ops of :meth:`observe_step` are the reference both are tested
-        against.
+        ``is_first``; every sequence's first step counts as one (zero state *and* zero
+        previous action, as DreamerV2, whose replay marks ``is_first[0]`` of every sampled
+        sequence): a window from inside an episode starts as if the episode started there.
+        With autograd on, :mod:`mtd.model.observe_loop` computes the loop where it applies
+        (a CPU model with DreamerV2's LayerNorm and ELU); elsewhere ``step``, a compiled
+        :meth:`observe_step` (``run.compile``), if given, runs every step after the first; the
+        PyTorch ops of :meth:`observe_step` are the reference both are tested against.
         Returns h (B, L, deter), z (B, L, zdim) with straight-through gradients, and the
         posterior logits (B, L, stoch, classes).
         """
         B, L = action.shape
         keep = (~is_first).to(torch.float32)  # (B, L)
+        keep[:, 0] = 0.0  # every window starts afresh (see above)
         loop = None
         if torch.is_grad_enabled() and self.gru.linear.weight.requires_grad:
             dev = embed.device.type

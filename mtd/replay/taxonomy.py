@@ -183,9 +183,11 @@ def event_indices(assigned: np.ndarray, completed: np.ndarray) -> tuple[np.ndarr
         raise ValueError(f"assigned must have shape ({n},) to match completed {completed.shape}, "
                          f"got {assigned.shape}")
     a = np.full(k, NEVER_INDEX, np.int64)
-    # Reversed scatter: the last write per task is its smallest index.
-    idx = np.arange(n - 1, -1, -1, dtype=np.int64)
-    a[assigned[::-1].astype(np.int64)] = idx
+    # The first index per task: np.unique's return_index is the first occurrence by definition
+    # (a reversed scatter relied on the last write winning, which NumPy does not guarantee
+    # for repeated indices).
+    tasks, first = np.unique(assigned.astype(np.int64), return_index=True)
+    a[tasks] = first
     any_c = completed.any(0)
     c = np.where(any_c, completed.argmax(0), NEVER_INDEX).astype(np.int64)
     return a, c

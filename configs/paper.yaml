@@ -42,6 +42,7 @@ replay:
   batch: 16
   length: 50
   prefill: 10000
+  prioritize_ends: true  # DreamerV2's window weighting (its default, kept by the Crafter config)
 run:
   train_every: 5
   precision: auto      # 16-bit mixed: bf16 on CPUs with AMX / AVX-512-BF16, bf16/fp16 on CUDA

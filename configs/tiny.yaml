@@ -20,5 +20,7 @@ loss:
 replay:
   batch: 32
   length: 8
+  prioritize_ends: false  # 11-entry episodes, L 8: DreamerV2's weighting would put 9 of 12
+                          # shares on the last of 4 starts; uniform windows, as measured
 run:
   train_every: 2

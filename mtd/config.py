@@ -112,6 +112,10 @@ class ReplayConfig:
     batch: int = 16  # windows per batch
     length: int = 50  # steps per window
     prefill: int = 10000  # random-policy env steps before training starts
+    # DreamerV2's window weighting (its replay.prioritize_ends, on in the Crafter config):
+    # episodes equally likely, each one's last window L + 1 times as likely as another start;
+    # false: windows uniform over all (episode, start) pairs (docs/replay.md)
+    prioritize_ends: bool = True
 
 
 @dataclass

@@ -148,7 +148,8 @@ def train(cfg: Config, strategy, steps: int, seed: int = 0, agent=None,
                 on_episode(item, collector.steps)
         if collector.steps >= prefill and shard.num_episodes:
             while result.updates < (collector.steps - prefill) // every:
-                batch = shard.sample(cfg.replay.batch, cfg.replay.length, strategy)
+                batch = shard.sample(cfg.replay.batch, cfg.replay.length, strategy,
+                                     prioritize_ends=cfg.replay.prioritize_ends)
                 result.last_metrics = agent.train_step(batch)
                 result.updates += 1
                 collector.policy_version = result.updates

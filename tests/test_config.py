@@ -37,6 +37,16 @@ def test_paper_preset_is_design_table():
     assert set(PAPER_TABLE) <= listed  # every table entry is written out in the file
 
 
+def test_replay_window_weighting_per_preset():
+    # DreamerV2's prioritize_ends where the presets follow DreamerV2 (the default); the tiny
+    # world's 11-entry episodes keep uniform windows (its last start would get 9 of 12 shares)
+    assert Config().replay.prioritize_ends is True
+    assert load_config("paper").replay.prioritize_ends is True
+    assert load_config("laptop").replay.prioritize_ends is True
+    assert load_config("tiny").replay.prioritize_ends is False
+    assert load_config("paper", ["replay.prioritize_ends=false"]).replay.prioritize_ends is False
+
+
 @pytest.mark.parametrize("preset", PRESETS)
 def test_presets_load(preset):
     cfg = load_config(preset)

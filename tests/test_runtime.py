@@ -21,6 +21,7 @@ from mtd.config import load_config
 from mtd.loop import env_spec
 from mtd.runtime.driver import actor_name, run_training
 from ray_helpers import local_cluster
+from replay_helpers import random_episode
 
 REPO = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.timeout(900)
@@ -42,6 +43,31 @@ def check_run_dir(run_dir: Path):
 
 def expected_updates(cfg, env_steps):
     return (env_steps - cfg.replay.prefill) // cfg.run.train_every
+
+
+@pytest.mark.parametrize("prioritize", [False, True])
+def test_shard_actor_weighting_and_the_learners_split(tmp_path, prioritize):
+    """The shard actor samples with replay.prioritize_ends (episodes equally likely) or
+    without (windows uniform over starts) and reports the size the learner splits a batch
+    by: episodes or steps. Plain Python, no cluster."""
+    import numpy as np
+
+    from mtd.runtime.actors import ShardActor, _split
+
+    actor = ShardActor(10_000, str(tmp_path / "shard"), "all", 0, prioritize)
+    rng = np.random.default_rng(0)
+    for m in (4, 99):  # 5 and 100 entries: 1 and 96 starts for L = 5
+        actor.add(random_episode(rng, max_steps=m, p_death=0, p_complete=0))
+    episodes = []
+    for _ in range(10):
+        batch, size = actor.sample(64, 5)
+        episodes.append(batch["episode"])
+    assert size == {"steps": 105, "episodes": 2}
+    short = float(np.mean(np.concatenate(episodes) == 0))
+    assert (0.4 < short < 0.6) if prioritize else (short < 0.05)  # 1/2 or 1/97
+    assert _split(16, [size["episodes"], 0], rng) == [16, 0]
+    assert sum(_split(16, [3, 5], rng)) == 16 and _split(16, [0, 0], rng) == [0, 0]
+    assert not ray.is_initialized()  # plain Python started no Ray of its own
 
 
 @pytest.fixture(scope="module")

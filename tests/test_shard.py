@@ -175,19 +175,81 @@ def test_sample_keys_dtypes_and_rows_equal_relabel():
                 np.testing.assert_array_equal(batch[key][row], ref[key])
 
 
-def test_windows_uniform_over_episode_start_pairs():
-    # Lengths 5, 12, 30 with L = 10: 1, 3 and 21 valid starts; 25 pairs in all.
-    shard = ReplayShard(1_000, seed=7)
+def window_counts(seed, **kw):
+    """Counts of the 25 (episode, start) pairs of episodes of 5, 12 and 30 entries (1, 3 and
+    21 starts for L = 10) over 200 batches of 64 "all" windows."""
+    shard = ReplayShard(1_000, seed=seed)
     for n in (5, 12, 30):
         shard.add(fixed_episode([0] * n, [], k=2))
     counts = np.zeros(25)
     offsets = {0: 0, 1: 1, 2: 4}
     for _ in range(200):
-        batch = shard.sample(64, 10, "all")
+        batch = shard.sample(64, 10, "all", **kw)
         for e, s in zip(batch["episode"], batch["start"]):
             counts[offsets[int(e)] + int(s)] += 1
+    return shard, counts
+
+
+def test_windows_uniform_over_episode_start_pairs():
+    # Lengths 5, 12, 30 with L = 10: 1, 3 and 21 valid starts; 25 pairs in all.
+    shard, counts = window_counts(7)
     assert_chi2(counts, np.full(25, counts.sum() / 25))
     assert shard.stats()["redraws"] == 0
+
+
+def prioritized_expectation(lens, length):
+    """DreamerV2's window probabilities, written out: episode 1/E, then u uniform in [0, N]
+    and s = min(u, max(N - L, 0))."""
+    probs = []
+    for n in lens:
+        last = max(n - length, 0)
+        p = np.zeros(last + 1)
+        for u in range(n + 1):
+            p[min(u, last)] += 1 / (n + 1) / len(lens)
+        probs.append(p)
+    return np.concatenate(probs)
+
+
+@pytest.mark.parametrize("exact", [False, True])
+def test_prioritize_ends_weights_episodes_equally_and_their_last_window(exact, monkeypatch):
+    # Lengths 5, 12, 30 with L = 10: 1, 3 and 21 starts, as above, now each episode 1/3 and
+    # its last start 1, 11/13 and 11/31 of it. exact: every window from the weighted
+    # enumeration (no rejection rounds), which must give the same distribution.
+    if exact:
+        monkeypatch.setattr(sampler, "MAX_ROUNDS", 0)
+    shard, counts = window_counts(17, prioritize_ends=True)
+    expected = prioritized_expectation([5, 12, 30], 10)
+    assert_chi2(counts, expected * counts.sum())
+    assert shard.stats()["fallbacks"] == (200 if exact else 0)
+    # against the uniform weighting the 30-entry episode's last window is 1/25 of all
+    assert abs(counts[24] / counts.sum() - 11 / 93) < 0.02
+
+
+def test_prioritize_ends_with_rejections_keeps_the_weights_of_accepted_windows():
+    # fc: task 1 completes at entry 9 of a 12-entry episode, so with L = 4 starts 0..8 have a
+    # candidate and the last start (8) is one of them; the other episode (no completion) has
+    # none. Accepted windows follow the prioritized weights restricted to starts 0..8.
+    shard = ReplayShard(1_000, seed=18)
+    shard.add(fixed_episode([0] * 12, [(9, 1)], k=2))
+    shard.add(fixed_episode([0] * 20, [], k=2))
+    starts = np.concatenate([shard.sample(64, 4, "fc", prioritize_ends=True)["start"]
+                             for _ in range(60)])
+    assert set(starts.tolist()) <= set(range(9))
+    weights = np.r_[np.ones(8), 5.0]  # u in [0, 12]: starts 0..7 once, 8 five times
+    assert_chi2(np.bincount(starts, minlength=9), weights / weights.sum() * len(starts))
+    assert shard.stats()["redraws"] > 0
+
+
+def test_start_weights_sum_to_one_per_episode():
+    rng = np.random.default_rng(3)
+    lens = rng.integers(1, 80, size=40)
+    for length in (1, 7, 50, 100):
+        counts, _ = sampler.start_counts(lens, length)
+        eps = np.repeat(np.arange(len(lens)), counts)
+        starts = np.concatenate([np.arange(c) for c in counts])
+        w = sampler.start_weights(lens, counts, eps, starts)
+        np.testing.assert_allclose(np.bincount(eps, w), 1.0, rtol=1e-12)
+        np.testing.assert_allclose(w, prioritized_expectation(lens, length) * len(lens))
 
 
 @pytest.mark.parametrize("strategy", ["all", "fc", "aa"])
@@ -266,6 +328,8 @@ def ReplayShard_with(records, **kw):
 
 def test_sample_argument_errors():
     empty = ReplayShard(100)
+    with pytest.raises(ValueError, match="prioritize_ends must be True or False, got 'yes'"):
+        empty.sample(2, 2, "nr", prioritize_ends="yes")
     with pytest.raises(ValueError, match="cannot sample from an empty replay shard"):
         empty.sample(2, 2, "nr")
     shard = ReplayShard_with(episodes(2))

@@ -7,8 +7,9 @@ K = 22, a few completions each, death or truncation):
   dominate) and once it is full (evicting), and with persistence (write + fsync per episode);
 * memory of stored steps against the bytes of their arrays, as process RSS growth over the
   inserts and as tracemalloc-traced bytes of a smaller shard;
-* the median time of a B x L relabeled batch for every named strategy, strategies interleaved
-  repeat by repeat so that machine noise hits all alike, with each one's ratio to ``nr``;
+* the median time of a B x L relabeled batch for every named strategy under both window
+  weightings (``replay.prioritize_ends`` false and true), interleaved repeat by repeat so that
+  machine noise hits all alike, with each one's ratio to ``nr``;
 * reload time of the persisted shard.
 
 The process pins itself to one core (``--cores``) so the figures are single-core ones.
@@ -168,17 +169,18 @@ def main(argv: list[str] | None = None) -> int:
 
     # -- sampling, strategies interleaved -----------------------------------------------------
     b, length = args.batch, args.length
-    names = list(STRATEGIES)
-    for name in names:  # warm-up
+    # every strategy under both window weightings (replay.prioritize_ends false / true)
+    modes = [(name, False) for name in STRATEGIES] + [(name, True) for name in STRATEGIES]
+    for name, ends in modes:  # warm-up
         for _ in range(5):
-            shard.sample(b, length, name)
-    times = {name: [] for name in names}
+            shard.sample(b, length, name, prioritize_ends=ends)
+    times = {mode: [] for mode in modes}
     for rep in range(args.repeats):
-        order = names[rep % len(names):] + names[: rep % len(names)]
-        for name in order:
+        order = modes[rep % len(modes):] + modes[: rep % len(modes)]
+        for name, ends in order:
             t0 = time.perf_counter()
-            shard.sample(b, length, name)
-            times[name].append(time.perf_counter() - t0)
+            shard.sample(b, length, name, prioritize_ends=ends)
+            times[name, ends].append(time.perf_counter() - t0)
     src = np.frombuffer(rng.bytes(b * length * args.image ** 2 * 3), np.uint8).reshape(
         b, length, args.image, args.image, 3)
     copy_times = []
@@ -188,21 +190,22 @@ def main(argv: list[str] | None = None) -> int:
         for row in range(b):
             out[row] = src[row]
         copy_times.append(time.perf_counter() - t0)
-    nr = statistics.median(times["nr"])
+    nr = statistics.median(times["nr", False])
     print(f"sample {b} x {length} from {shard.num_steps} steps, median of {args.repeats} "
-          f"(ratio to nr measured in the same run):")
-    for name in names:
-        med = statistics.median(times[name])
-        q1, _, q3 = statistics.quantiles(times[name], n=4)
-        print(f"  {name:4s} {med * 1e3:7.3f} ms  (IQR {q1 * 1e3:.3f}-{q3 * 1e3:.3f})  "
+          f"(ratio to nr measured in the same run; +ends: replay.prioritize_ends):")
+    for name, ends in modes:
+        med = statistics.median(times[name, ends])
+        q1, _, q3 = statistics.quantiles(times[name, ends], n=4)
+        label = name + ("+ends" if ends else "")
+        print(f"  {label:8s} {med * 1e3:7.3f} ms  (IQR {q1 * 1e3:.3f}-{q3 * 1e3:.3f})  "
               f"x{med / nr:.3f}")
     shard.reset_stats()
-    for name in names:
-        shard.sample(256, length, name)
+    for name, ends in modes:
+        shard.sample(256, length, name, prioritize_ends=ends)
     print(f"  image copy floor (B x L images into a fresh array): "
           f"{statistics.median(copy_times) * 1e3:.3f} ms")
     st = shard.stats()
-    print(f"  redraws per 256 windows, all strategies together: {st['redraws']}; "
+    print(f"  redraws per 256 windows, all strategies and weightings together: {st['redraws']}; "
           f"fallbacks: {st['fallbacks']}")
     del shard
 

@@ -4,13 +4,17 @@ The inputs are per-episode tables of a shard: ``lens`` (E,) entries per episode 
 taxonomy's event indices ``a``, ``c`` (E, K) (:func:`mtd.replay.taxonomy.event_indices`).
 
 * Windows: for length L, episode e has ``counts[e] = max(N_e - L, 0) + 1`` starts; a window is
-  uniform over all ``(e, s)`` pairs (inverse CDF over ``cum = cumsum(counts)``).
+  uniform over all ``(e, s)`` pairs (inverse CDF over ``cum = cumsum(counts)``), or, with
+  ``prioritize_ends`` (DreamerV2's replay, ``replay.prioritize_ends``), an episode uniform over
+  the shard's episodes and then ``s = min(u, counts[e] - 1)`` for ``u`` uniform in
+  ``[0, N_e]``: the last start gets ``N_e + 2 - counts[e]`` (``L + 1`` when ``N_e >= L``) of
+  ``N_e + 1`` shares (:func:`start_weights`).
 * Labels: uniform over the strategy's candidates at t = s; a window without candidates is
   rejected. Accepted i.i.d. draws are uniform over the pairs that have candidates.
 * Rounds: each round draws 2x (first round) or :data:`OVERDRAW` x the missing windows and keeps
   the first accepted ones in draw order (still i.i.d. rejection sampling). After
   :data:`MAX_ROUNDS` rounds the rest come from the enumerated pairs with candidates
-  (:func:`pairs_with_candidates`), which is the same distribution.
+  (:func:`pairs_with_candidates`), drawn with the pairs' weights: the same distribution.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ import numpy as np
 
 from mtd.replay.taxonomy import variation_codes
 
-__all__ = ["MAX_ROUNDS", "OVERDRAW", "Draw", "start_counts", "draw_labels",
+__all__ = ["MAX_ROUNDS", "OVERDRAW", "Draw", "start_counts", "start_weights", "draw_labels",
            "pairs_with_candidates", "draw"]
 
 MAX_ROUNDS = 32
@@ -48,6 +52,17 @@ def start_counts(lens: np.ndarray, length: int) -> tuple[np.ndarray, np.ndarray]
     """(E,) valid starts per episode for windows of ``length`` and their cumulative sum."""
     counts = np.maximum(lens - length, 0) + 1
     return counts, np.cumsum(counts)
+
+
+def start_weights(lens: np.ndarray, counts: np.ndarray, episode: np.ndarray,
+                  start: np.ndarray) -> np.ndarray:
+    """Probabilities of the windows ``(episode, start)`` under ``prioritize_ends`` up to the
+    factor 1 / E: ``1 / (N_e + 1)`` for every start but the last, ``(N_e + 2 - counts[e]) /
+    (N_e + 1)`` for the last (``(L + 1) / (N_e + 1)`` when ``N_e >= L``; 1 for an episode
+    shorter than L, whose only start is 0)."""
+    n = lens[episode].astype(np.float64)
+    last = start == counts[episode] - 1
+    return np.where(last, n + 2 - counts[episode], 1.0) / (n + 1)
 
 
 def draw_labels(rng: np.random.Generator, table: np.ndarray, a: np.ndarray, c: np.ndarray,
@@ -88,7 +103,8 @@ def pairs_with_candidates(table: np.ndarray, length: int, lens: np.ndarray, a: n
 
 def draw(rng: np.random.Generator, table: np.ndarray, batch: int, counts: np.ndarray,
          cum: np.ndarray, a: np.ndarray, c: np.ndarray,
-         exact: Callable[[], tuple[np.ndarray, np.ndarray]]) -> Draw:
+         exact: Callable[[], tuple[np.ndarray, np.ndarray]],
+         lens: np.ndarray | None = None) -> Draw:
     """Chooses ``batch`` windows and labels (see the module docstring).
 
     Args:
@@ -96,6 +112,7 @@ def draw(rng: np.random.Generator, table: np.ndarray, batch: int, counts: np.nda
         exact: returns :func:`pairs_with_candidates` for this shard, strategy and L (the
             caller caches it, and raises when there are none); called only after
             :data:`MAX_ROUNDS` rounds.
+        lens: (E,) episode lengths for ``prioritize_ends`` windows; None: uniform over pairs.
     """
     epi = np.empty(batch, np.int64)
     start = np.empty(batch, np.int64)
@@ -105,9 +122,13 @@ def draw(rng: np.random.Generator, table: np.ndarray, batch: int, counts: np.nda
     redraws = 0
     for round_ in range(MAX_ROUNDS):
         m = pending.size * (2 if round_ == 0 else OVERDRAW)
-        u = rng.integers(cum[-1], size=m)
-        e = np.searchsorted(cum, u, side="right")
-        s = u - (cum[e] - counts[e])
+        if lens is None:
+            u = rng.integers(cum[-1], size=m)
+            e = np.searchsorted(cum, u, side="right")
+            s = u - (cum[e] - counts[e])
+        else:
+            e = rng.integers(len(lens), size=m)
+            s = np.minimum(rng.integers(lens[e] + 1), counts[e] - 1)
         got_label, got_code = draw_labels(rng, table, a[e], c[e], s)
         idx = np.flatnonzero(got_label >= 0)[: pending.size]
         # Rejections a one-at-a-time sampler would have seen before its last acceptance.
@@ -118,7 +139,12 @@ def draw(rng: np.random.Generator, table: np.ndarray, batch: int, counts: np.nda
         if not pending.size:
             return Draw(epi, start, label, code, redraws, False)
     eps, starts = exact()
-    pick = rng.integers(eps.size, size=pending.size)
+    if lens is None:
+        pick = rng.integers(eps.size, size=pending.size)
+    else:
+        cw = np.cumsum(start_weights(lens, counts, eps, starts))
+        pick = np.minimum(np.searchsorted(cw, rng.random(pending.size) * cw[-1], side="right"),
+                          eps.size - 1)
     e, s = eps[pick], starts[pick]
     got_label, got_code = draw_labels(rng, table, a[e], c[e], s)
     epi[pending], start[pending], label[pending], code[pending] = e, s, got_label, got_code

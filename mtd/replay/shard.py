@@ -14,7 +14,10 @@ Sampling reads only the windows it returns.
 Sampling: a window start s of an episode with N entries is drawn uniformly over all valid
 ``(episode, s)`` pairs of the shard, ``s`` in ``[0, max(N - L, 0)]`` (full windows inside the
 episode; padding only for episodes shorter than L), so longer episodes are drawn
-proportionally more often. The label is drawn uniformly over the strategy's candidates at t = s;
+proportionally more often; or, with ``prioritize_ends`` (DreamerV2's replay), an episode
+uniformly and then ``s = min(u, max(N - L, 0))`` for ``u`` uniform in ``[0, N]``, so every
+episode is drawn equally often and its last window (the one holding its end) gets ``L + 1``
+of the ``N + 1`` shares. The label is drawn uniformly over the strategy's candidates at t = s;
 a pair without candidates is redrawn (:mod:`mtd.replay.sampler`). After
 :data:`~mtd.replay.sampler.MAX_ROUNDS` rounds of redraws the remaining windows are drawn exactly
 from the enumerated pairs that have candidates (the same distribution), and if there are none
@@ -255,7 +258,7 @@ class ReplayShard:
     # -- sampling -------------------------------------------------------------------------
 
     def sample(self, batch_size: int, length: int, strategy: StrategySpec = "nr",
-               rng: np.random.Generator | None = None) -> dict:
+               rng: np.random.Generator | None = None, prioritize_ends: bool = False) -> dict:
         """A batch of relabeled windows (see :mod:`mtd.replay.relabel` for the targets).
 
         Args:
@@ -263,6 +266,9 @@ class ReplayShard:
             length: L >= 1.
             strategy: a name, a ``+``-joined spec or a frozenset of abbreviations.
             rng: a generator to draw from instead of the shard's own.
+            prioritize_ends: DreamerV2's window weighting (episodes equally likely, the last
+                start of each with L + 1 shares; :mod:`mtd.replay.sampler`) instead of windows
+                uniform over all (episode, start) pairs.
 
         Returns:
             ``image`` (B, L, H, W, 3) uint8, ``action`` (B, L) int64, ``task`` (B, L, K)
@@ -276,6 +282,8 @@ class ReplayShard:
         """
         batch_size = _positive("batch_size", batch_size)
         length = _positive("length", length)
+        if not isinstance(prioritize_ends, (bool, np.bool_)):
+            raise ValueError(f"prioritize_ends must be True or False, got {prioritize_ends!r}")
         variations = strategy if isinstance(strategy, frozenset) else parse_strategy(strategy)
         table = allowed_table(variations)
         if not table.any():
@@ -303,7 +311,8 @@ class ReplayShard:
                     f"({self.num_steps} steps) in this shard")
             return self._exact_cache[1:]
 
-        got = draw(rng, table, batch_size, counts, cum, a_all, c_all, exact)
+        got = draw(rng, table, batch_size, counts, cum, a_all, c_all, exact,
+                   lens if prioritize_ends else None)
         self._redraws += got.redraws
         self._fallbacks += int(got.fallback)
         return self._gather(got.episode, got.start, got.label, got.code, length)

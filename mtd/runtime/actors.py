@@ -26,7 +26,10 @@ LEARNER_STATE = "learner.json"
 
 
 def _restarted() -> int:
-    """1 when this actor process is a restart after a crash (new env seeds then)."""
+    """1 when this actor process is a restart after a crash (new env seeds then); 0 outside
+    Ray (plain-Python use), where asking for the runtime context would start a local Ray."""
+    if not ray.is_initialized():
+        return 0
     try:
         return int(ray.get_runtime_context().was_current_actor_reconstructed)
     except Exception:  # not inside an actor (plain-Python tests)
@@ -195,10 +198,13 @@ def _fetch_weights(ref):
 
 class ShardActor:
     """Hosts one :class:`~mtd.replay.ReplayShard` persisted under ``directory``; samples with the
-    run's strategy inside the shard. A restarted shard reloads its episodes from disk."""
+    run's strategy (and ``replay.prioritize_ends`` weighting) inside the shard. A restarted
+    shard reloads its episodes from disk."""
 
-    def __init__(self, capacity: int, directory: str, strategy: str, seed: int):
+    def __init__(self, capacity: int, directory: str, strategy: str, seed: int,
+                 prioritize_ends: bool = False):
         self.strategy = parse_strategy(strategy)
+        self.prioritize_ends = bool(prioritize_ends)
         self.shard = ReplayShard(capacity, directory=directory, seed=seed + 7919 * _restarted())
 
     def add(self, record: dict) -> int:
@@ -208,17 +214,22 @@ class ShardActor:
         return {"steps": self.shard.num_steps, "episodes": self.shard.num_episodes}
 
     def sample(self, batch: int, length: int):
-        """``(batch dict, num_steps)``, or ``(None, 0)`` while the shard holds no episode."""
+        """``(batch dict, size)`` with :meth:`size`, or ``(None, size)`` while the shard holds
+        no episode."""
         if self.shard.num_episodes == 0 or batch <= 0:
-            return None, self.shard.num_steps
-        return self.shard.sample(batch, length, self.strategy), self.shard.num_steps
+            return None, self.size()
+        out = self.shard.sample(batch, length, self.strategy,
+                                prioritize_ends=self.prioritize_ends)
+        return out, self.size()
 
     def stats(self) -> dict:
         return self.shard.stats()
 
 
 def _split(batch: int, sizes: list[int], rng) -> list[int]:
-    """Shares of a batch per shard, proportional to the steps each holds."""
+    """Shares of a batch per shard, proportional to ``sizes``: the steps each holds (windows
+    uniform over (episode, start) pairs, about one per step), or its episodes under
+    ``replay.prioritize_ends`` (episodes equally likely across shards)."""
     sizes = np.asarray(sizes, float)
     if sizes.sum() <= 0:
         return [0] * len(sizes)
@@ -260,7 +271,8 @@ class Learner:
             self.restored = True
         ray.get(coordinator.restore.remote(self.agent.updates))
         self._writer = None
-        self._sizes: list[int] | None = None  # steps per shard, as last reported
+        self._sizes: list[int] | None = None  # steps (or episodes) per shard, last reported
+        self._size_key = "episodes" if self.cfg.replay.prioritize_ends else "steps"
         self._requests = 0
         self.wait_s = 0.0
         self.train_s = 0.0
@@ -274,20 +286,22 @@ class Learner:
         return self._writer
 
     def _request(self) -> list:
-        """Sample calls for the next batch, shared out by the steps each shard holds. Sizes
-        come back with every sample reply; the shards are polled only while one holds
-        nothing yet, and every 50 batches (so a shard left out is seen again)."""
+        """Sample calls for the next batch, shared out by the steps (under
+        ``replay.prioritize_ends``: the episodes) each shard holds. Sizes come back with every
+        sample reply; the shards are polled only while one holds nothing yet, and every 50
+        batches (so a shard left out is seen again)."""
         self._requests += 1
         if self._sizes is None or 0 in self._sizes or self._requests % 50 == 0:
-            self._sizes = [s["steps"] for s in ray.get([s.size.remote() for s in self.shards])]
+            self._sizes = [s[self._size_key]
+                           for s in ray.get([s.size.remote() for s in self.shards])]
         shares = _split(self.cfg.replay.batch, self._sizes, self.rng)
         return [(i, self.shards[i].sample.remote(n, self.cfg.replay.length))
                 for i, n in enumerate(shares) if n > 0]
 
     def _gather(self, pending) -> dict | None:
         parts = []
-        for (i, _), (part, steps) in zip(pending, ray.get([ref for _, ref in pending])):
-            self._sizes[i] = steps
+        for (i, _), (part, size) in zip(pending, ray.get([ref for _, ref in pending])):
+            self._sizes[i] = size[self._size_key]
             if part is not None:
                 parts.append(part)
         return _concat(parts) if parts else None

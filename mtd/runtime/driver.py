@@ -107,7 +107,7 @@ def start_actors(cfg: Config, spec: dict, strategy: str, run_dir: Path, seed: in
     shard_cls = ray.remote(num_cpus=0, scheduling_strategy="SPREAD", **RESTART)(ShardActor)
     shards = [shard_cls.options(**name(f"shard-{i}")).remote(
                   per_shard, str(run_dir / runlog.REPLAY_DIR / f"shard_{i}"), strategy,
-                  seed * 100 + i)
+                  seed * 100 + i, cfg.replay.prioritize_ends)
               for i in range(r.num_shards)]
     gpu = r.device != "cpu" and cluster_has_gpu()
     learner_opts = {"num_cpus": r.learner_cpus, "num_gpus": 1 if gpu else 0, **RESTART}

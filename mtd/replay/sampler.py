@@ -10,7 +10,8 @@ taxonomy's event indices ``a``, ``c`` (E, K) (:func:`mtd.replay.taxonomy.event_i
   ``[0, N_e]``: the last start gets ``N_e + 2 - counts[e]`` (``L + 1`` when ``N_e >= L``) of
   ``N_e + 1`` shares (:func:`start_weights`).
 * Labels: uniform over the strategy's candidates at t = s; a window without candidates is
-  rejected. Accepted i.i.d. draws are uniform over the pairs that have candidates.
+  rejected. Accepted i.i.d. draws follow the window weighting restricted to the pairs that
+  have candidates.
 * Rounds: each round draws 2x (first round) or :data:`OVERDRAW` x the missing windows and keeps
   the first accepted ones in draw order (still i.i.d. rejection sampling). After
   :data:`MAX_ROUNDS` rounds the rest come from the enumerated pairs with candidates

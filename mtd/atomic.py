@@ -42,8 +42,14 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, mode: int = 0o64
     prefix = tmp_prefix if tmp_prefix is not None else f".{path.name}."
     fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=tmp_suffix, dir=path.parent)
     try:
-        os.fchmod(fd, mode)
-        with os.fdopen(fd, "wb") as f:
+        f = os.fdopen(fd, "wb")  # owns fd from here: closed even if fchmod fails
+    except BaseException:
+        os.close(fd)
+        os.unlink(tmp)
+        raise
+    try:
+        with f:
+            os.fchmod(fd, mode)
             f.write(data)
             f.flush()
             os.fsync(f.fileno())

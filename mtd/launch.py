@@ -76,6 +76,25 @@ def _default_runs_dir() -> Path:
     return Path("runs")
 
 
+def _check_resumed_replay(stored, cfg) -> None:
+    """Refuses resume overrides that would drop or strand replay episodes already on disk.
+
+    Each shard reopens ``shard_<i>/`` with capacity ``replay.capacity // run.num_shards`` and
+    evicts (deletes) its oldest episodes beyond that, so a smaller capacity or more shards
+    deletes stored episodes and fewer shards leaves whole directories unread.
+    """
+    old_n, new_n = stored.run.num_shards, cfg.run.num_shards
+    if new_n != old_n:
+        raise UsageError(f"run.num_shards={new_n} differs from the resumed run's {old_n}: its "
+                         f"episodes are stored per shard (shard_0..shard_{old_n - 1}); "
+                         f"resume with run.num_shards={old_n}")
+    old_c, new_c = stored.replay.capacity, cfg.replay.capacity
+    if new_c < old_c:
+        raise UsageError(f"replay.capacity={new_c} is below the resumed run's {old_c}: "
+                         "reopening the shards would delete stored episodes; keep it at "
+                         f"{old_c} or more")
+
+
 def prepare(args: argparse.Namespace) -> dict:
     """Validates every argument; returns what the run needs. Raises :class:`UsageError`."""
     from mtd.replay import parse_strategy
@@ -92,9 +111,11 @@ def prepare(args: argparse.Namespace) -> dict:
             raise UsageError(f"--strategy {args.strategy!r} differs from the resumed run's "
                              f"{info['strategy']!r}; leave it out when resuming")
         try:
-            cfg = apply_overrides(config_from_dict(info["config"]), args.set)
+            stored = config_from_dict(info["config"])
+            cfg = apply_overrides(stored, args.set)
         except ConfigError as exc:
             raise UsageError(str(exc)) from None
+        _check_resumed_replay(stored, cfg)
         strategy, seed = info["strategy"], int(info["seed"])
         steps = args.steps or int(info["steps"])
         config_name = info["config_name"]

@@ -69,6 +69,34 @@ def test_resume_strategy_mismatch_and_existing_logdir(clean_env, capsys):
     assert "already holds a run" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("override,match", [
+    ("run.num_shards=2", "run.num_shards=2 differs from the resumed run's 1"),
+    ("replay.capacity=1000", "replay.capacity=1000 is below the resumed run's 50000"),
+])
+def test_resume_refuses_overrides_that_drop_stored_episodes(clean_env, capsys, override,
+                                                            match):
+    from mtd.config import load_config
+
+    run = clean_env / "run"
+    runlog.write_run_info(run, runlog.make_run_info("cpa", 0, load_config("test"), "test",
+                                                    3000))
+    before = sorted(p.name for p in run.iterdir())
+    assert launch.main(["--resume", str(run), "--set", override]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err, err
+    assert sorted(p.name for p in run.iterdir()) == before
+
+
+def test_resume_accepts_a_larger_capacity(clean_env):
+    from mtd.config import load_config
+
+    run = clean_env / "run"
+    runlog.write_run_info(run, runlog.make_run_info("cpa", 0, load_config("test"), "test",
+                                                    3000))
+    args = launch.parse_args(["--resume", str(run), "--set", "replay.capacity=60000"])
+    assert launch.prepare(args)["cfg"].replay.capacity == 60000
+
+
 def test_env_address_is_checked_too(clean_env, capsys, monkeypatch):
     monkeypatch.setenv("RAY_ADDRESS", f"127.0.0.1:{free_port()}")
     assert launch.main(["--strategy", "nr", "--logdir", str(clean_env / "r")]) == 2

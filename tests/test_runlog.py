@@ -316,3 +316,21 @@ def test_atomic_write_never_leaves_a_torn_file(tmp_path, monkeypatch):
     path.write_text("{torn")
     with pytest.raises(runlog.RunDirError, match="not valid JSON"):
         runlog.read_summary(tmp_path)
+
+
+def test_atomic_write_that_fails_early_closes_its_file(tmp_path, monkeypatch):
+    from mtd import atomic
+
+    path = tmp_path / "state.json"
+    atomic.atomic_write_bytes(path, b"old")
+    open_fds = len(os.listdir("/proc/self/fd"))
+
+    def refuse(*args):
+        raise PermissionError("fchmod refused")
+
+    monkeypatch.setattr(os, "fchmod", refuse)
+    for _ in range(3):
+        with pytest.raises(PermissionError):
+            atomic.atomic_write_bytes(path, b"new")
+    assert len(os.listdir("/proc/self/fd")) == open_fds  # no descriptor left open
+    assert path.read_bytes() == b"old" and os.listdir(tmp_path) == ["state.json"]

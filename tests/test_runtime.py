@@ -17,7 +17,7 @@ import pytest
 import ray
 
 from mtd import runlog
-from mtd.config import load_config
+from mtd.config import config_to_dict, load_config
 from mtd.loop import env_spec
 from mtd.runtime.driver import actor_name, run_training
 from ray_helpers import local_cluster
@@ -54,20 +54,84 @@ def test_shard_actor_weighting_and_the_learners_split(tmp_path, prioritize):
 
     from mtd.runtime.actors import ShardActor, _split
 
+    from mtd.records import decode, encode
+
     actor = ShardActor(10_000, str(tmp_path / "shard"), "all", 0, prioritize)
     rng = np.random.default_rng(0)
     for m in (4, 99):  # 5 and 100 entries: 1 and 96 starts for L = 5
-        actor.add(random_episode(rng, max_steps=m, p_death=0, p_complete=0))
+        actor.add(encode(random_episode(rng, max_steps=m, p_death=0, p_complete=0)))
     episodes = []
     for _ in range(10):
         batch, size = actor.sample(64, 5)
-        episodes.append(batch["episode"])
+        episodes.append(decode(batch)["episode"])
     assert size == {"steps": 105, "episodes": 2}
     short = float(np.mean(np.concatenate(episodes) == 0))
     assert (0.4 < short < 0.6) if prioritize else (short < 0.05)  # 1/2 or 1/97
     assert _split(16, [size["episodes"], 0], rng) == [16, 0]
     assert sum(_split(16, [3, 5], rng)) == 16 and _split(16, [0, 0], rng) == [0, 0]
     assert not ray.is_initialized()  # plain Python started no Ray of its own
+
+
+class _Handle:
+    """A stand-in for a Ray actor handle: ``handle.method.remote(*args)`` calls ``fn``."""
+
+    def __init__(self, **methods):
+        for name, fn in methods.items():
+            setattr(self, name, type("M", (), {"remote": staticmethod(fn)})())
+
+
+def test_no_pickle_on_the_data_path(tmp_path):
+    """Episode records, batches and weights cross Ray as mtd.records bytes and everything else
+    the actors exchange as plain values: msgpack packs each payload without a fallback, so Ray
+    serializes them with msgpack, not pickle. Plain Python, no cluster."""
+    import msgpack
+    import numpy as np
+
+    from mtd.model import Agent, Policy
+    from mtd.records import REQUIRED, decode
+    from mtd.runtime.actors import EnvActor, ShardActor
+
+    cfg = load_config("test")
+    spec = env_spec(cfg)
+    sent, lines = [], []
+    shard = ShardActor(10_000, str(tmp_path / "shard"), "cpa", 0, True)
+
+    def add(data):
+        sent.append(data)
+        return shard.add(data)
+
+    env_actor = EnvActor(0, config_to_dict(cfg), spec, _Handle(report_episodes=lines.extend),
+                         [_Handle(add=add)], seed=0, max_pending=10**6)
+    finished = []
+    while len(finished) < 2:
+        finished += env_actor.collector.step(None)
+    env_actor._send(finished)
+
+    def plain(value):  # what Ray's msgpack serializer takes without its pickle fallback
+        return msgpack.packb(value, use_bin_type=True) is not None
+
+    assert len(sent) == len(finished) and all(isinstance(d, bytes) and plain(d) for d in sent)
+    for item, data in zip(finished, sent):
+        got = decode(data)
+        assert all(np.array_equal(got[k], item.record[k]) for k in REQUIRED)
+    assert plain(lines) and len(lines) == len(finished)
+    stored = shard.shard.episode(0)
+    assert all(np.array_equal(stored[k], finished[0].record[k]) for k in REQUIRED)
+    reply = shard.sample(cfg.replay.batch, cfg.replay.length)
+    assert plain(reply) and plain(shard.stats())
+    batch = decode(reply[0])
+    assert batch["image"].shape[:2] == (cfg.replay.batch, cfg.replay.length)
+    agent = Agent(cfg, spec["num_tasks"], spec["num_actions"], spec["image_shape"])
+    from mtd.records import encode
+
+    payload = encode(agent.get_weights())  # what Learner.publish puts
+    assert plain(payload)
+    policy = Policy(cfg, spec["num_tasks"], spec["num_actions"], spec["image_shape"])
+    policy.set_weights(decode(payload))
+    assert policy.version == agent.updates
+    with pytest.raises(TypeError, match="bytes of mtd.records.encode"):
+        shard.add(finished[0].record)  # a dict would go through Ray's pickle
+    assert not ray.is_initialized()
 
 
 @pytest.fixture(scope="module")

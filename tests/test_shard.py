@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 import pytest
 
-from mtd.records import RecordError, encode
+from mtd.records import REQUIRED, RecordError, encode
 from mtd.replay import STEP_KEYS, VARIATIONS, ReplayShard, candidates, relabel
 from mtd.replay import sampler
 from mtd.replay.taxonomy import allowed_table, event_indices
@@ -113,6 +113,50 @@ def test_many_inserts_and_evictions_keep_tables_consistent():
         ref = relabel(rec, int(batch["start"][row]), 8, int(batch["label"][row]))
         for key in STEP_KEYS:
             np.testing.assert_array_equal(batch[key][row], ref[key])
+
+
+def test_add_encoded_keeps_the_sent_bytes_and_equals_add(tmp_path):
+    recs = episodes(4, seed=21)
+    recs[1]["policy_version"] = np.asarray(7, np.int64)
+    plain = ReplayShard_with(recs, seed=3)
+    shard = ReplayShard(100_000, directory=tmp_path, seed=3)
+    sent = [encode(rec) for rec in recs]
+    assert [shard.add_encoded(data) for data in sent[:3]] == [0, 1, 2]
+    assert shard.add_encoded(bytearray(sent[3])) == 3  # copied to immutable bytes first
+    for i, data in enumerate(sent):  # the file is the bytes the actor sent
+        assert (tmp_path / f"{i:012d}.mtde").read_bytes() == data
+        got = shard.episode(i)
+        assert set(got) == set(recs[i])
+        for key in recs[i]:
+            np.testing.assert_array_equal(got[key], recs[i][key])
+            assert key not in REQUIRED or not got[key].flags.writeable
+    assert shard.num_steps == plain.num_steps and shard.nbytes == plain.nbytes
+    x, y = plain.sample(16, 10, "ac"), shard.sample(16, 10, "ac")
+    for key in x:
+        np.testing.assert_array_equal(x[key], y[key])
+    reloaded = ReplayShard(100_000, directory=tmp_path, seed=3)
+    assert reloaded.episode_ids() == [0, 1, 2, 3]
+
+
+def test_add_encoded_refuses_bad_bytes_and_changes_nothing(tmp_path):
+    shard = ReplayShard(10_000, directory=tmp_path)
+    data = encode(episodes(1)[0])
+    shard.add_encoded(data)
+    before = (shard.episode_ids(), shard.num_steps, shard.stats(), sorted(os.listdir(tmp_path)))
+    flipped = bytearray(data)
+    flipped[-5] ^= 0xFF
+    with pytest.raises(RecordError, match="checksum"):
+        shard.add_encoded(bytes(flipped))
+    with pytest.raises(RecordError, match="truncated"):
+        shard.add_encoded(data[:6])
+    bad = episodes(1, seed=3)[0]
+    bad["assigned"] = bad["assigned"] + 100
+    with pytest.raises(RecordError, match="assigned"):
+        shard.add_encoded(encode(bad))
+    with pytest.raises(TypeError, match="use add\\(\\) for a dict"):
+        shard.add_encoded(episodes(1)[0])
+    assert (shard.episode_ids(), shard.num_steps, shard.stats(),
+            sorted(os.listdir(tmp_path))) == before
 
 
 def test_invalid_record_changes_nothing():

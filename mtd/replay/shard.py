@@ -7,7 +7,7 @@
 ((16, 50, 64, 64, 3), (16,))
 
 Storage: each episode's record arrays are stored once (copied on :meth:`ReplayShard.add`,
-read-only; the decoded file buffer on reload), next to its per-task first-assignment and
+read-only; the decoded bytes on :meth:`ReplayShard.add_encoded` and on reload), next to its per-task first-assignment and
 completion indices (:func:`mtd.replay.taxonomy.event_indices`, computed once at insert).
 Sampling reads only the windows it returns.
 
@@ -38,7 +38,7 @@ from typing import Mapping
 
 import numpy as np
 
-from mtd.records import REQUIRED, RecordError, validate
+from mtd.records import REQUIRED, RecordError, decode, validate
 from mtd.replay import storage
 from mtd.replay.relabel import STEP_KEYS, empty_batch, fill_row, finish_batch
 from mtd.replay.sampler import draw, pairs_with_candidates, start_counts
@@ -165,13 +165,29 @@ class ReplayShard:
                 the shard's. Nothing stored changes.
             OSError: the episode file could not be written (nothing stored changes).
         """
+        return self._add(record, None)
+
+    def add_encoded(self, data: bytes) -> int:
+        """:meth:`add` for a record encoded with :func:`mtd.records.encode` (what the Ray env
+        actors send): decoded, validated, written to disk as the same bytes, and kept as
+        read-only views of them (no copy). Raises as :meth:`add`; corrupt or truncated bytes
+        raise :class:`RecordError`."""
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise TypeError(f"add_encoded takes the bytes of mtd.records.encode(record), got "
+                            f"{type(data).__name__}; use add() for a dict of arrays")
+        data = bytes(data)  # immutable: the stored arrays are views of it
+        return self._add(decode(data), data)
+
+    def _add(self, record: Mapping[str, np.ndarray], data: bytes | None) -> int:
         k = validate(record)
         self._check_compatible(k, record["image"].shape[1:], "record")
         eid = self._next_id
         path = None
         if self.directory is not None:
-            path = storage.write_episode(self.directory, eid, record)
-        arrays = {key: _owned(record[key]) for key in REQUIRED}
+            path = (storage.write_episode(self.directory, eid, record) if data is None
+                    else storage.write_encoded(self.directory, eid, data))
+        keep = _owned if data is None else _kept
+        arrays = {key: keep(record[key]) for key in REQUIRED}
         self._next_id = eid + 1
         self._insert(eid, arrays, _version(record), path)
         return eid

@@ -18,7 +18,8 @@ from pathlib import Path
 from mtd.atomic import atomic_write_bytes
 from mtd.records import decode, encode, validate
 
-__all__ = ["SUFFIX", "episode_path", "scan", "write_episode", "read_episode", "delete_episode"]
+__all__ = ["SUFFIX", "episode_path", "scan", "write_episode", "write_encoded", "read_episode",
+           "delete_episode"]
 
 SUFFIX = ".mtde"
 _TMP_PREFIX = ".tmp-"
@@ -62,8 +63,12 @@ def write_episode(directory: Path, episode_id: int, record) -> Path:
     On failure (disk full, permissions) the temporary file is removed and the error raised;
     no partial episode file is ever visible under its final name.
     """
-    directory = Path(directory)
-    return atomic_write_bytes(episode_path(directory, episode_id), encode(record),
+    return write_encoded(directory, episode_id, encode(record))
+
+
+def write_encoded(directory: Path, episode_id: int, data: bytes) -> Path:
+    """:func:`write_episode` for a record already encoded with :func:`mtd.records.encode`."""
+    return atomic_write_bytes(episode_path(Path(directory), episode_id), data,
                               tmp_prefix=f"{_TMP_PREFIX}{episode_id:012d}-",
                               tmp_suffix=_TMP_SUFFIX)
 

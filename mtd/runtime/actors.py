@@ -1,8 +1,16 @@
 """The Ray actors: env actors, replay shards and the learner.
 
 Everything here is a plain class; :mod:`mtd.runtime.driver` wraps them with ``ray.remote`` and
-the resources, restart policy and placement of the run. Each one is built from picklable
+the resources, restart policy and placement of the run. Each one is built from plain
 arguments (the config as a dict, the env spec, the run directory), never from live objects.
+
+No pickle on the data path: episode records (env actor -> shard), batches (shard -> learner)
+and published weights (learner -> env and eval actors) cross Ray as the bytes of
+:func:`mtd.records.encode` (msgpack, NumPy arrays as an ext type, CRC32), which Ray passes as
+msgpack; everything else that crosses (sizes, stats lines, status) is plain ints, floats,
+strings, lists and dicts, which Ray also serializes with msgpack, not pickle. (The one
+non-plain value is the ``ObjectRef`` of the published weights, a reference that Ray
+serializes itself; the weights behind it are bytes.)
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ from mtd import runlog
 from mtd.config import config_from_dict, learner_threads
 from mtd.envs import make_env
 from mtd.loop import Collector
+from mtd.records import decode, encode
 from mtd.replay import ReplayShard, parse_strategy
 
 CHECKPOINT = "latest.ckpt"
@@ -104,7 +113,7 @@ class EnvActor:
         for item in finished:
             shard = self.shards[self._next_shard]
             self._next_shard = (self._next_shard + 1) % len(self.shards)
-            self._pending.append(shard.add.remote(item.record))
+            self._pending.append(shard.add.remote(encode(item.record)))
             lines.append(runlog.episode_stats(
                 item.record, item.info.get("achievements"), self.spec["task_names"], 0,
                 int(item.record.get("policy_version", 0)), extra={"actor": self.index}))
@@ -191,7 +200,7 @@ def _fetch_weights(ref):
     object dies with its owner, the learner, and a learner killed between publishing and this
     fetch leaves a dead reference in the coordinator until its restart publishes again."""
     try:
-        return ray.get(ref)
+        return decode(ray.get(ref))
     except ray.exceptions.ObjectLostError:  # OwnerDiedError among them
         return None
 
@@ -207,20 +216,21 @@ class ShardActor:
         self.prioritize_ends = bool(prioritize_ends)
         self.shard = ReplayShard(capacity, directory=directory, seed=seed + 7919 * _restarted())
 
-    def add(self, record: dict) -> int:
-        return self.shard.add(record)
+    def add(self, data: bytes) -> int:
+        """Stores one episode sent as ``mtd.records.encode(record)``; returns its id."""
+        return self.shard.add_encoded(data)
 
     def size(self) -> dict:
-        return {"steps": self.shard.num_steps, "episodes": self.shard.num_episodes}
+        return {"steps": int(self.shard.num_steps), "episodes": int(self.shard.num_episodes)}
 
     def sample(self, batch: int, length: int):
-        """``(batch dict, size)`` with :meth:`size`, or ``(None, size)`` while the shard holds
-        no episode."""
+        """``(encoded batch, size)``: the batch dict as ``mtd.records.encode`` bytes, and
+        :meth:`size`; ``(None, size)`` while the shard holds no episode."""
         if self.shard.num_episodes == 0 or batch <= 0:
             return None, self.size()
         out = self.shard.sample(batch, length, self.strategy,
                                 prioritize_ends=self.prioritize_ends)
-        return out, self.size()
+        return encode(out), self.size()
 
     def stats(self) -> dict:
         return self.shard.stats()
@@ -303,7 +313,7 @@ class Learner:
         for (i, _), (part, size) in zip(pending, ray.get([ref for _, ref in pending])):
             self._sizes[i] = size[self._size_key]
             if part is not None:
-                parts.append(part)
+                parts.append(decode(part))
         return _concat(parts) if parts else None
 
     def _wait_for_data(self) -> None:
@@ -317,7 +327,7 @@ class Learner:
             time.sleep(0.2)
 
     def publish(self) -> None:
-        ref = ray.put(self.agent.get_weights())
+        ref = ray.put(encode(self.agent.get_weights()))
         self.coordinator.publish.remote(self.agent.updates, [ref])
 
     def checkpoint(self) -> None:
@@ -351,7 +361,8 @@ class Learner:
             self.train_s += time.perf_counter() - t1
             updates = self.agent.updates
             if "policy_version" in batch:
-                known = batch["policy_version"] >= 0
+                # version 0: random prefill / initial weights, not a learned policy's lag
+                known = batch["policy_version"] > 0
                 if known.any():
                     lags.append(float(np.mean(updates - batch["policy_version"][known])))
             if updates % run.broadcast_every == 0 or updates == 1:

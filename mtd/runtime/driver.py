@@ -283,8 +283,10 @@ def _write_scalars(writer, run: Run, status: dict, scalars: dict, fps: float, li
     writer.add_scalar("run/updates", status["updates"], step)
     writer.add_scalar("run/train_ratio_achieved", status["ratio"], step)
     writer.add_scalar("run/train_ratio_target", status["target_ratio"], step)
-    lag = [status["version"] - line.get("policy_version", 0) for line in lines]
-    writer.add_scalar("run/policy_lag_episodes", float(np.mean(lag)), step)
+    lag = [status["version"] - line["policy_version"] for line in lines
+           if line.get("policy_version", 0) > 0]  # as summary.json: learned weights only
+    if lag:
+        writer.add_scalar("run/policy_lag_episodes", float(np.mean(lag)), step)
     learner = status.get("learner") or {}
     for key in ("policy_lag", "wait_fraction", "updates_per_s"):
         if key in learner:

@@ -71,6 +71,27 @@ def test_codec_nested_and_scalars():
     assert out["z"].shape == (0, 4)
 
 
+def test_codec_bytes_are_the_documented_layout():
+    """The pre-sized packer writes what plain msgpack writes: header (magic, version, CRC32 of
+    the body) + the msgpack map with arrays as ext type 1 (dtype, shape, raw bytes)."""
+    import struct
+    import zlib
+
+    import msgpack
+
+    rec = {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "n": {"b": np.zeros(0, np.int64)},
+           "s": "text", "x": [1, np.ones(3, np.uint8)]}
+
+    def ext(arr):
+        meta = msgpack.packb([arr.dtype.str, list(arr.shape)])
+        return msgpack.ExtType(1, meta + arr.tobytes())
+
+    plain = {"a": ext(rec["a"]), "n": {"b": ext(rec["n"]["b"])}, "s": "text",
+             "x": [1, ext(rec["x"][1])]}
+    body = msgpack.packb(plain, use_bin_type=True)
+    assert encode(rec) == struct.pack("<4sBI", b"MTDE", 1, zlib.crc32(body)) + body
+
+
 def test_codec_refuses_object_arrays():
     with pytest.raises(TypeError):
         encode({"x": np.array([object()])})

@@ -228,15 +228,15 @@ def test_decoder_leaves_transposed_convolution_biases_to_the_fused_norm(monkeypa
     real = fused.ln_elu
     monkeypatch.setattr(fused, "ln_elu", lambda *a: calls.append(a[4] is not None) or real(*a))
     plain = run(False)
-    assert calls == [False] * 3
+    assert calls == [True, False, False]  # the first layer's per-channel bias always
     calls.clear()
     folded = run(True)
-    assert calls == [False, True, True]  # the two inner transposed convolutions' biases
+    assert calls == [True, True, True]  # and the two inner transposed convolutions' biases
     ref = _param_grads(dec, feat, dy, "fp32")
     for name in ref:  # both as close to float32 as each other (bf16 rounding)
         assert _rel(folded[name], ref[name].double()) < 0.03, name
         assert _rel(plain[name], ref[name].double()) < 0.03, name
-    for name in ("net.2.bias", "net.5.bias"):  # the folded biases
+    for name in ("first_bias", "net.2.bias", "net.5.bias"):  # the biases in the norm
         assert _rel(folded[name], plain[name].double()) < 0.02, name
     # where the kernel does not take the tensor after all, norm_act adds the bias itself
     monkeypatch.setattr(fused, "MIN_ELEMENTS", 1 << 40)

@@ -52,18 +52,24 @@ def test_dreamerv2_encoder_decoder_shapes():
     assert dec(torch.randn(2, 2048)).shape == (2, 3, 64, 64)
 
 
-def test_decoder_first_layer_is_the_transposed_convolution_on_1x1():
+@pytest.mark.parametrize("norm", ["layer", "none"])
+def test_decoder_first_layer_is_the_transposed_convolution_on_1x1(norm):
+    """The first layer is DreamerV2's ConvTranspose2d on the 1x1 input, bias included: one
+    per channel (``first_bias``, 8 here, not 5 x 5 x 8). The whole decoder equals the
+    stock-module version."""
     torch.manual_seed(0)
-    dec = Decoder(8, (64, 64, 3), 2, (5, 5, 6, 6))
-    x = torch.randn(3, dec.width)
+    dec = Decoder(6, (64, 64, 3), 2, (5, 5, 6, 6), norm=norm)
+    init_weights(dec)
+    assert dec.first.bias is None and dec.first_bias.shape == (8,)
+    feat = torch.randn(3, 6)
     conv = torch.nn.ConvTranspose2d(dec.width, 2 * 2 ** 2, 5, stride=2)
     # weight[(i, j, o), c] of the linear layer == conv.weight[c, o, i, j]
     with torch.no_grad():
+        dec.first_bias.normal_()
         conv.weight.copy_(dec.first.weight.view(5, 5, -1, dec.width).permute(3, 2, 0, 1))
-        conv.bias.copy_(dec.first.bias.view(5, 5, -1)[0, 0])
-        dec.first.bias.copy_(conv.bias.repeat(25))
-    got = dec.first(x).unflatten(-1, (5, 5, -1)).permute(0, 3, 1, 2)
-    torch.testing.assert_close(got, conv(x[:, :, None, None]), atol=1e-5, rtol=1e-5)
+        conv.bias.copy_(dec.first_bias)
+    want = dec.net(conv(dec.linear(feat)[:, :, None, None]))
+    torch.testing.assert_close(dec(feat), want, atol=1e-5, rtol=1e-5)
 
 
 def test_image_size_must_fit_kernels():

@@ -565,9 +565,11 @@ class Decoder(nn.Module):
         chans = [c if i == n - 1 else depth * 2 ** (n - i - 2) for i in range(n)]
         # The first transposed convolution sees a 1x1 image, so it is a linear map from
         # ``width`` to k*k*channels; computed as one matrix product (much faster than the
-        # transposed-convolution kernel), with the output laid out as an NHWC image.
+        # transposed-convolution kernel), with the output laid out as an NHWC image. Its bias
+        # is the convolution's, one per channel (not one per output position).
         self.k0, self.c0 = kernels[0], chans[0]
-        self.first = Linear(self.width, self.k0 * self.k0 * self.c0)
+        self.first = Linear(self.width, self.k0 * self.k0 * self.c0, bias=False)
+        self.first_bias = nn.Parameter(torch.zeros(self.c0))
         layers: list[nn.Module] = []
         if n > 1:
             layers += self._post(chans[0], act, norm)
@@ -587,14 +589,17 @@ class Decoder(nn.Module):
         fans = self.k0 * self.k0 * (self.width + self.c0)
         bound = (6.0 / fans) ** 0.5
         nn.init.uniform_(self.first.weight, -bound, bound)
-        nn.init.zeros_(self.first.bias)
+        nn.init.zeros_(self.first_bias)
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
         x = self.first(self.linear(feat))
         x = x.unflatten(-1, (self.k0, self.k0, self.c0)).permute(0, 3, 1, 2)  # NCHW view
         if not self.channels_last:
             x = x.contiguous()
-        return run_layers(self.net, x)
+        mods = list(self.net)
+        if len(mods) >= 2 and isinstance(mods[0], ChannelNorm):  # the bias inside the norm
+            return run_layers(mods[2:], mods[0](x, mods[1], pre=self.first_bias))
+        return run_layers(mods, x + self.first_bias.view(-1, 1, 1).to(x.dtype))
 
 
 class GRUCell(nn.Module):

@@ -123,13 +123,16 @@ def test_imagination_with_and_without_the_rollout_kernels(monkeypatch):
     inp_slow, act_slow = run()
     assert len(calls) == 6
     assert inp_fast.dtype == inp_slow.dtype == torch.bfloat16
-    # The first step matches to bf16 rounding of h; later, a logit within a rounding of a
-    # CDF step can pick another class and the rollouts part (sampling is chaotic), so the
-    # rest agrees in distribution: most actions and classes equal.
-    D = m.deter
+    # The first step matches to bf16 rounding of h, so its samples agree but for a logit
+    # within a rounding of a CDF step (1 of these 320 categoricals with this seed, 0 with
+    # seeds 2-4); later the rollouts part (sampling is chaotic), so the rest agrees in
+    # distribution: most actions and classes equal.
+    D, Z = m.deter, m.stoch * m.classes
     torch.testing.assert_close(inp_fast[1, :, :D].float(), inp_slow[1, :, :D].float(),
                                atol=1e-2, rtol=1e-2)
-    assert torch.equal(inp_fast[1, :, D:], inp_slow[1, :, D:])
+    z1f, z1s = (x[1, :, D:D + Z].view(N, m.stoch, m.classes) for x in (inp_fast, inp_slow))
+    assert (z1f != z1s).any(-1).float().mean().item() <= 0.02
+    assert torch.equal(inp_fast[1, :, D + Z:], inp_slow[1, :, D + Z:])  # the task labels
     assert torch.equal(act_fast[0], act_slow[0])
     assert (act_fast == act_slow).float().mean().item() > 0.9
     zf = inp_fast[1:, :, D:D + m.stoch * m.classes].float()

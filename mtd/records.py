@@ -245,7 +245,7 @@ def encode(record: Mapping[str, Any]) -> bytes:
     """Record (any dict of arrays, numbers and strings) -> bytes.
 
     The packer's buffer starts at the arrays' size: grown by doubling from msgpack's default,
-    a 10 MB batch took 22 ms to encode here against 6 ms pre-sized (same bytes)."""
+    a 9.9 MB batch took 19 ms to encode against 11 ms pre-sized (same bytes; docs/runtime.md)."""
     packer = msgpack.Packer(default=_default, use_bin_type=True,
                             buf_size=_array_bytes(record) + 65536)
     body = packer.pack(dict(record))

@@ -7,8 +7,9 @@
 ((16, 50, 64, 64, 3), (16,))
 
 Storage: each episode's record arrays are stored once (copied on :meth:`ReplayShard.add`,
-read-only; the decoded bytes on :meth:`ReplayShard.add_encoded` and on reload), next to its per-task first-assignment and
-completion indices (:func:`mtd.replay.taxonomy.event_indices`, computed once at insert).
+read-only; views of the decoded bytes on :meth:`ReplayShard.add_encoded` and on reload), next
+to its per-task first-assignment and completion indices
+(:func:`mtd.replay.taxonomy.event_indices`, computed once at insert).
 Sampling reads only the windows it returns.
 
 Sampling: a window start s of an episode with N entries is drawn uniformly over all valid

@@ -9,7 +9,8 @@ that are still going (no ``summary.json`` yet) and says how many env steps each 
 ``DIR`` receives ``report.md`` (runs table, per-task success in the layout of the paper's
 Appendix A, Overall and Assigned scores as in Figure 4 and Table 2, greedy evaluation episodes
 in a separate section when there are any), ``report.json`` (the same numbers), and PNG plots:
-``scores.png``, ``per_task.png`` and one ``curve-<run>.png`` per run (Figure 3). A RUN_DIR may
+``scores.png``, ``per_task.png``, one ``curve-<run>.png`` per run (Figure 3) and, with
+evaluation episodes, ``eval_scores.png``. A RUN_DIR may
 also be a folder whose subfolders are run directories (a sweep's ``--logdir``).
 """
 
@@ -292,6 +293,8 @@ def build_markdown(runs: Sequence[RunData], agg: dict, eval_agg: dict, task_name
                                                       "of `eval.jsonl`; these are *not* the "
                                                       "paper's protocol, which scores training "
                                                       "episodes") + [""]
+        if "eval_scores" in plots:
+            out += [f"![Greedy evaluation scores per strategy]({plots['eval_scores']})", ""]
         out += _per_task_section(eval_agg, task_names, "overall_rates",
                                  "### Per-task success of the evaluation episodes",
                                  "Evaluation episodes only.") + [""]

@@ -167,6 +167,7 @@ def test_eval_episodes_are_reported_separately(sweep, tmp_path):
     md = (tmp_path / "out" / "report.md").read_text()
     assert "## Greedy evaluation episodes (not training episodes)" in md
     assert (tmp_path / "out" / "eval_scores.png").is_file()
+    assert "![Greedy evaluation scores per strategy](eval_scores.png)" in md
 
 
 def test_plots_are_valid_pngs_and_curves_omit_never_completed_tasks(tmp_path):

@@ -16,8 +16,8 @@
 #    decoder, the recurrent steps), interleaved in one process, and the compilation time.
 #
 # Each step has its own time limit, so a hang costs that step only; every step's output
-# goes to $OUT (default runs/gpu-check) as it is printed, and summary.txt lists which steps
-# passed. Settings (environment): MTD_CHECK_DEVICE (cuda), MTD_CHECK_CONFIG (paper),
+# goes to $OUT (default gpu-check-out/, outside runs/, which mtd.report reads as run
+# directories) as it is printed, and summary.txt lists which steps passed. Settings (environment): MTD_CHECK_DEVICE (cuda), MTD_CHECK_CONFIG (paper),
 # MTD_CHECK_TRAIN_CONFIG (the same), MTD_CHECK_REPEATS (20), MTD_CHECK_UPDATES (300),
 # MTD_CHECK_PREFILL (the config's), MTD_CHECK_COMPILE (1; 0 skips step 5),
 # MTD_CHECK_LIMIT (seconds per step, 150), MTD_CHECK_WHEELS (.whl), PYTHON (python3).
@@ -25,7 +25,7 @@
 set -u -o pipefail
 cd "$(dirname "$0")/.."
 export PYTHONUNBUFFERED=1
-OUT=${OUT:-runs/gpu-check}
+OUT=${OUT:-gpu-check-out}
 DEVICE=${MTD_CHECK_DEVICE:-cuda}
 CONFIG=${MTD_CHECK_CONFIG:-paper}
 TRAIN_CONFIG=${MTD_CHECK_TRAIN_CONFIG:-$CONFIG}

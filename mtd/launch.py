@@ -29,13 +29,20 @@ class UsageError(Exception):
     """A bad argument: printed as one line, exit status 2."""
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):
+        """A malformed command line (unknown flag, ``--steps abc``): one line, exit 2, as
+        every other bad input (argparse would print its usage block first)."""
+        self.exit(EXIT_USAGE, f"error: {message} (python -m mtd.launch --help lists the arguments)\n")
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m mtd.launch", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = _Parser(prog="python -m mtd.launch", description=__doc__,
+                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--strategy", help="relabel strategy: nr, fc, cpa, aa, ac, all, or a custom "
                    "'+'-joined set of NaNc FaNc NaFc FaFc PaNc PaFc (required unless --resume)")
     p.add_argument("--config", default="laptop",
-                   help="preset name (paper, laptop, test) or a YAML path (default: laptop)")
+                   help="preset name (paper, laptop, test, tiny) or a YAML path (default: laptop)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key, e.g. --set replay.batch=8 (repeatable)")
     p.add_argument("--steps", type=int, default=None,

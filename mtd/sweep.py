@@ -253,6 +253,9 @@ def run_sweep(strategies: Sequence[str] | str, seeds: int | Sequence[int], steps
         cfg = load_config(config, overrides)
     except ConfigError as exc:
         raise SweepError(str(exc)) from None
+    if steps <= cfg.replay.prefill:  # as mtd.launch: every run would exit 2
+        raise SweepError(f"--steps {steps} must exceed the prefill of {cfg.replay.prefill} env "
+                         "steps (replay.prefill) for the learner to train")
     overrides_dict = _override_dict(overrides)
     launch = list(launch_cmd) if launch_cmd else _default_launch()
     logdir = Path(logdir)
@@ -407,6 +410,14 @@ def _report(runs: Sequence[RunSpec], logdir: Path, steps: int, log) -> None:
     log(f"sweep: report in {logdir / 'report' / 'report.md'}")
 
 
+def _default_logdir() -> Path:
+    """``runs/sweep`` beside mtd.launch's default runs: under ``$MTD_RUNS_DIR`` when set, under
+    ``~/mtd-runs`` in a Ray job (whose working directory Ray deletes later)."""
+    from mtd.launch import _default_runs_dir
+
+    return Path(os.environ.get("MTD_RUNS_DIR") or _default_runs_dir()) / "sweep"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m mtd.sweep", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -418,8 +429,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=200_000,
                         help="env-step budget per run (default 200000, the paper's stage 1)")
     parser.add_argument("--config", default="paper", help="preset or YAML (default paper)")
-    parser.add_argument("--logdir", default="runs/sweep", help="sweep folder (default "
-                                                                "runs/sweep)")
+    parser.add_argument("--logdir", default=None,
+                        help="sweep folder (default runs/sweep; under $MTD_RUNS_DIR when set, "
+                             "under ~/mtd-runs in a Ray job, as mtd.launch's runs)")
     parser.add_argument("--address", default=None, help="Ray cluster (else RAY_ADDRESS, else "
                                                         "each run starts an embedded Ray)")
     parser.add_argument("--parallel", type=int, default=None,
@@ -435,7 +447,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return run_sweep(args.strategies, range(args.first_seed, args.first_seed + args.seeds),
-                         args.steps, args.config, args.logdir, args.address, args.parallel,
+                         args.steps, args.config, args.logdir or _default_logdir(),
+                         args.address, args.parallel,
                          args.overrides, report=not args.no_report, dry_run=args.dry_run)
     except SweepError as exc:
         print(f"error: {exc}", file=sys.stderr)

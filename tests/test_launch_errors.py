@@ -52,6 +52,16 @@ def test_bad_input_exits_2_without_a_run_dir(clean_env, capsys, argv, match):
     assert not logdir.exists() and not (clean_env / "runs").exists()
 
 
+@pytest.mark.parametrize("argv,match", [(["--steps", "abc"], "invalid int value: 'abc'"),
+                                        (["--strategy", "cpa", "--bogus"], "unrecognized")])
+def test_malformed_command_line_is_one_line_too(clean_env, capsys, argv, match):
+    with pytest.raises(SystemExit) as exit_info:
+        launch.main(argv)
+    err = capsys.readouterr().err.strip()
+    assert exit_info.value.code == 2
+    assert len(err.splitlines()) == 1 and err.startswith("error: ") and match in err, err
+
+
 def test_resume_of_a_non_run_dir(clean_env, capsys):
     (clean_env / "notarun").mkdir()
     assert launch.main(["--resume", str(clean_env / "notarun")]) == 2

@@ -138,7 +138,7 @@ def test_parallel_limit_is_held(tmp_path, fake, monkeypatch):
     launch, calls = fake
     monkeypatch.setenv("FAKE_SLEEP", "0.6")
     t0 = time.monotonic()
-    rc = sweep.run_sweep("nr,fc", 2, 500, config="test", logdir=tmp_path / "s", parallel=2,
+    rc = sweep.run_sweep("nr,fc", 2, 1000, config="test", logdir=tmp_path / "s", parallel=2,
                          launch_cmd=launch, report=False, poll_s=0.05, log=quiet)
     took = time.monotonic() - t0
     assert rc == 0
@@ -216,6 +216,7 @@ def run_cli(*args, env=None, **kw):
 @pytest.mark.parametrize("args, message", [
     (["--strategies", "nr,bogus"], "unknown strategy 'bogus'"),
     (["--steps", "0"], "--steps must be positive"),
+    (["--steps", "500"], "--steps 500 must exceed the prefill of 500 env steps"),
     (["--seeds", "0"], "--seeds must be at least 1"),
     (["--parallel", "0"], "--parallel must be at least 1"),
     (["--set", "replay.bach=4"], "unknown config key 'replay.bach'"),
@@ -236,7 +237,7 @@ def test_cli_uses_the_launch_env_var_and_forwards_sigterm(tmp_path, fake):
     logdir = tmp_path / "s"
     proc = subprocess.Popen(
         [sys.executable, "-m", "mtd.sweep", "--strategies", "nr,fc", "--seeds", "1",
-         "--steps", "500", "--config", "test", "--logdir", str(logdir), "--parallel", "2",
+         "--steps", "1000", "--config", "test", "--logdir", str(logdir), "--parallel", "2",
          "--no-report"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
         text=True, env={**os.environ, "MTD_SWEEP_LAUNCH": " ".join(launch),
                         "FAKE_SLEEP": "30"})
@@ -253,7 +254,7 @@ def test_cli_uses_the_launch_env_var_and_forwards_sigterm(tmp_path, fake):
                                                                              "nr-seed0"]
     for name in ("fc-seed0", "nr-seed0"):
         assert runlog.read_summary(logdir / name)["finished"] is False
-    proc = run_cli("--strategies", "nr,fc", "--seeds", "1", "--steps", "500", "--config",
+    proc = run_cli("--strategies", "nr,fc", "--seeds", "1", "--steps", "1000", "--config",
                    "test", "--logdir", logdir, "--dry-run",
                    env={"MTD_SWEEP_LAUNCH": " ".join(launch)})
     assert proc.returncode == 0 and proc.stdout.count(": resume: ") == 2, proc.stdout
@@ -294,3 +295,15 @@ def test_address_local_means_an_embedded_ray_per_run(tmp_path, fake, monkeypatch
                            log=lines.append) == 0
     assert "1 at a time" in lines[0] and lines[1].endswith("--address local")
     assert not (tmp_path / "s").exists()
+
+
+def test_default_logdir_follows_mtd_launch(monkeypatch, tmp_path):
+    """runs/sweep here; under $MTD_RUNS_DIR when set; under ~/mtd-runs in a Ray job, whose
+    working directory Ray deletes later."""
+    monkeypatch.delenv("MTD_RUNS_DIR", raising=False)
+    monkeypatch.delenv("RAY_JOB_CONFIG_JSON_ENV_VAR", raising=False)
+    assert sweep._default_logdir() == Path("runs/sweep")
+    monkeypatch.setenv("RAY_JOB_CONFIG_JSON_ENV_VAR", "{}")
+    assert sweep._default_logdir() == Path.home() / "mtd-runs" / "sweep"
+    monkeypatch.setenv("MTD_RUNS_DIR", str(tmp_path))
+    assert sweep._default_logdir() == tmp_path / "sweep"

@@ -135,7 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m mtd.bench learner", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="paper", help="preset name or YAML path")
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides")
+    p.add_argument("--set", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="config overrides (repeatable; several per --set too)")
     p.add_argument("--repeats", type=int, default=3, help="timed updates per mode (median)")
     p.add_argument("--fp32-repeats", type=int, default=None,
                    help="timed fp32 updates (default: --repeats)")

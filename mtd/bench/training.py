@@ -54,7 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m mtd.bench training", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="paper", help="preset name or YAML path")
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides")
+    p.add_argument("--set", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="config overrides (repeatable; several per --set too)")
     p.add_argument("--device", default=None, help="cpu / cuda (default: run.device)")
     p.add_argument("--strategy", default="cpa", help="relabel strategy (default: cpa)")
     p.add_argument("--prefill", type=int, default=None,

@@ -24,7 +24,7 @@ spec:
   ttlSecondsAfterFinished: 600
   backoffLimit: 0
   rayClusterSpec:
-    rayVersion: "2.60.1"
+    rayVersion: "2.61.0"
     authOptions:
       mode: token
     headGroupSpec:

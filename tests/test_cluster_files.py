@@ -225,3 +225,6 @@ def test_rayjob_images_and_volumes():
     base = re.search(r"ARG RAY_IMAGE=rayproject/ray:(\d+\.\d+\.\d+)",
                      (DOCKER / "Dockerfile.cpu").read_text()).group(1)
     assert spec["rayVersion"] == base
+    pinned = re.search(r'"ray\[default\]==(\d+\.\d+\.\d+)"',
+                       (ROOT / "pyproject.toml").read_text())
+    assert pinned and pinned.group(1) == base  # jobs are submitted from the project's Ray

@@ -16,7 +16,9 @@ key                  shape, dtype         meaning at index s
 ``is_terminal``      (N,) bool            death or all tasks done
 ===================  ===================  =================================================
 
-Optional key: ``policy_version`` (() int64), the learner version that collected the episode.
+Optional keys (() int64 each): ``policy_version``, the learner version that collected the
+episode; ``episode_key``, a random id the sender gives the episode so that a replay shard
+stores a retried send once (:meth:`mtd.replay.ReplayShard.add`).
 
 The codec is msgpack with NumPy arrays as an ext type (dtype, shape, raw bytes) and a CRC32 of
 the body, so truncated or corrupt bytes are refused. There is no pickle anywhere.
@@ -54,7 +56,8 @@ REQUIRED: dict[str, tuple[np.dtype, str]] = {
     "is_last": (np.dtype(np.bool_), ""),
     "is_terminal": (np.dtype(np.bool_), ""),
 }
-OPTIONAL: dict[str, np.dtype] = {"policy_version": np.dtype(np.int64)}
+OPTIONAL: dict[str, np.dtype] = {"policy_version": np.dtype(np.int64),
+                                  "episode_key": np.dtype(np.int64)}
 
 
 class RecordError(ValueError):

@@ -111,9 +111,13 @@ def test_no_pickle_on_the_data_path(tmp_path):
         return msgpack.packb(value, use_bin_type=True) is not None
 
     assert len(sent) == len(finished) and all(isinstance(d, bytes) and plain(d) for d in sent)
+    keys = set()
     for item, data in zip(finished, sent):
         got = decode(data)
         assert all(np.array_equal(got[k], item.record[k]) for k in REQUIRED)
+        keys.add(int(got["episode_key"]))  # each episode its own key (idempotent retries)
+    assert len(keys) == len(finished)
+    assert shard.add(sent[0]) == 0 and shard.shard.num_episodes == len(finished)
     assert plain(lines) and len(lines) == len(finished)
     stored = shard.shard.episode(0)
     assert all(np.array_equal(stored[k], finished[0].record[k]) for k in REQUIRED)

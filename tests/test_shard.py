@@ -159,6 +159,31 @@ def test_add_encoded_refuses_bad_bytes_and_changes_nothing(tmp_path):
             sorted(os.listdir(tmp_path))) == before
 
 
+def test_an_episode_key_makes_a_retried_add_idempotent(tmp_path):
+    """A record whose episode_key a stored episode has is not stored again (also after a
+    reload from disk, as when Ray retries an add on a restarted shard); without a key, or
+    once the keyed episode is evicted, a record is stored anew."""
+    recs = episodes(3, seed=31, max_steps=40)
+    for i, rec in enumerate(recs):
+        rec["episode_key"] = np.asarray(1000 + i, np.int64)
+    shard = ReplayShard(100_000, directory=tmp_path)
+    assert [shard.add_encoded(encode(r)) for r in recs] == [0, 1, 2]
+    assert shard.add_encoded(encode(recs[1])) == 1 and shard.add(recs[2]) == 2
+    assert shard.num_episodes == 3 and shard.stats()["inserted"] == 3
+    assert len(os.listdir(tmp_path)) == 3
+    assert int(shard.episode(1)["episode_key"]) == 1001
+    reopened = ReplayShard(100_000, directory=tmp_path)
+    assert reopened.add_encoded(encode(recs[0])) == 0 and reopened.num_episodes == 3
+    plain = {k: v for k, v in recs[0].items() if k != "episode_key"}
+    assert reopened.add(plain) == 3 and reopened.add(plain) == 4  # no key: stored each time
+    small = ReplayShard(recs[1]["is_first"].size + 1)  # holds one episode at a time
+    assert small.add(recs[0]) == 0 and small.add(recs[1]) == 1  # evicts episode 0
+    assert small.add(recs[0]) == 2  # its key left with it
+    bad = dict(recs[0], episode_key=np.asarray([1, 2], np.int64))
+    with pytest.raises(RecordError, match="'episode_key' must be a int64 scalar"):
+        shard.add(bad)
+
+
 def test_invalid_record_changes_nothing():
     shard = ReplayShard(10_000)
     shard.add(episodes(1)[0])

@@ -52,13 +52,15 @@ __all__ = ["ReplayShard"]
 class _Episode:
     """One stored episode: its read-only record arrays and taxonomy indices."""
 
-    __slots__ = ("id", "arrays", "policy_version", "path", "nbytes")
+    __slots__ = ("id", "arrays", "policy_version", "path", "nbytes", "key")
 
-    def __init__(self, eid: int, arrays: dict, policy_version: int, path: Path | None):
+    def __init__(self, eid: int, arrays: dict, policy_version: int, path: Path | None,
+                 key: int | None):
         self.id = eid
         self.arrays = arrays
         self.policy_version = policy_version
         self.path = path
+        self.key = key
         self.nbytes = sum(arr.nbytes for arr in arrays.values())
 
 
@@ -104,6 +106,7 @@ class ReplayShard:
         self._num_steps = 0
         self._nbytes = 0
         self._next_id = 0
+        self._keys: dict[int, int] = {}  # episode_key -> id of the stored episodes that have one
         self._generation = 0  # bumped on every insert / eviction
         self._exact_cache: tuple | None = None
         self._starts_cache: tuple = (None, None)  # (generation, L, starts per episode, cumsum)
@@ -154,12 +157,19 @@ class ReplayShard:
         record = dict(ep.arrays)
         if ep.policy_version >= 0:
             record["policy_version"] = np.array(ep.policy_version, np.int64)
+        if ep.key is not None:
+            record["episode_key"] = np.array(ep.key, np.int64)
         return record
 
     # -- insert ---------------------------------------------------------------------------
 
     def add(self, record: Mapping[str, np.ndarray]) -> int:
         """Validates and stores a finished episode; returns its id (0, 1, 2, ...).
+
+        A record with an ``episode_key`` that a stored episode has (from this process or from
+        the files reloaded at start) is not stored again: its id is returned. That makes a
+        retried send idempotent, e.g. Ray re-running an ``add`` whose first run wrote the file
+        but died before replying. Records without a key are always stored.
 
         Raises:
             RecordError: invalid record (names the field), or a K or image shape other than
@@ -182,6 +192,9 @@ class ReplayShard:
     def _add(self, record: Mapping[str, np.ndarray], data: bytes | None) -> int:
         k = validate(record)
         self._check_compatible(k, record["image"].shape[1:], "record")
+        key = _key(record)
+        if key is not None and key in self._keys:  # a retried add: the episode is stored
+            return self._keys[key]
         eid = self._next_id
         path = None
         if self.directory is not None:
@@ -190,7 +203,7 @@ class ReplayShard:
         keep = _owned if data is None else _kept
         arrays = {key: keep(record[key]) for key in REQUIRED}
         self._next_id = eid + 1
-        self._insert(eid, arrays, _version(record), path)
+        self._insert(eid, arrays, _version(record), path, key)
         return eid
 
     def _check_compatible(self, k: int, image_shape: tuple[int, ...], what: str) -> None:
@@ -203,7 +216,8 @@ class ReplayShard:
             raise RecordError(f"{what} has images of shape {tuple(image_shape)} but this shard "
                               f"holds images of shape {self._image_shape}")
 
-    def _insert(self, eid: int, arrays: dict, policy_version: int, path: Path | None) -> None:
+    def _insert(self, eid: int, arrays: dict, policy_version: int, path: Path | None,
+                key: int | None = None) -> None:
         k = arrays["task_reward"].shape[1]
         if self._k is None:
             self._k, self._image_shape = k, tuple(arrays["image"].shape[1:])
@@ -213,8 +227,10 @@ class ReplayShard:
         if len(self._eps) == len(self._lens):
             self._compact(grow=True)
         pos = len(self._eps)
-        ep = _Episode(eid, arrays, policy_version, path)
+        ep = _Episode(eid, arrays, policy_version, path, key)
         self._eps.append(ep)
+        if key is not None:
+            self._keys[key] = eid
         self._lens[pos] = arrays["is_first"].shape[0]
         self._a[pos], self._c[pos] = a, c
         self._num_steps += int(self._lens[pos])
@@ -232,6 +248,8 @@ class ReplayShard:
         self._lo += 1
         self._generation += 1
         self._lifetime["evicted"] += 1
+        if ep.key is not None:
+            self._keys.pop(ep.key, None)
         if ep.path is not None:
             storage.delete_episode(ep.path)
         if self._lo > 64 and self._lo * 2 > len(self._eps):
@@ -268,7 +286,7 @@ class ReplayShard:
                               RuntimeWarning, stacklevel=3)
                 continue
             arrays = {key: _kept(record[key]) for key in REQUIRED}
-            self._insert(eid, arrays, _version(record), path)
+            self._insert(eid, arrays, _version(record), path, _key(record))
         if files:
             self._next_id = files[-1][0] + 1
 
@@ -384,6 +402,11 @@ class ReplayShard:
     def __repr__(self) -> str:
         return (f"ReplayShard({self.num_episodes} episodes, {self.num_steps}/"
                 f"{self.capacity_steps} steps, K={self._k}, directory={self.directory})")
+
+
+def _key(record: Mapping) -> int | None:
+    value = record.get("episode_key")
+    return None if value is None else int(value)
 
 
 def _version(record: Mapping) -> int:

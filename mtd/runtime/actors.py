@@ -113,7 +113,9 @@ class EnvActor:
         for item in finished:
             shard = self.shards[self._next_shard]
             self._next_shard = (self._next_shard + 1) % len(self.shards)
-            self._pending.append(shard.add.remote(encode(item.record)))
+            # A random key per episode: a shard that Ray retries this add on stores it once.
+            key = np.asarray(int.from_bytes(os.urandom(8), "little") >> 1, np.int64)
+            self._pending.append(shard.add.remote(encode({**item.record, "episode_key": key})))
             lines.append(runlog.episode_stats(
                 item.record, item.info.get("achievements"), self.spec["task_names"], 0,
                 int(item.record.get("policy_version", 0)), extra={"actor": self.index}))

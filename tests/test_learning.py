@@ -10,8 +10,8 @@ In this room a task-blind fixed path (up, left, right, right, down, down, left, 
 all four corner objects in 8 of the 10 steps and scores 100 % on that metric, since a task is
 only reassigned once completed. So the test also shows that the policy acts on its task
 input: fed the one-hot of another task (rotated by one), the trained policy must do at least
-30 points worse (measured 2026-12-13: 78.9 % with the true label, 4.4 % rotated, random
-30.0 %).
+30 points worse (measured 2026-12-13 18:53: 82.7 % with the true label, 22.7 % rotated,
+random 30.0 %; docs/model.md).
 """
 
 import numpy as np

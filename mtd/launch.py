@@ -33,7 +33,8 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str):
         """A malformed command line (unknown flag, ``--steps abc``): one line, exit 2, as
         every other bad input (argparse would print its usage block first)."""
-        self.exit(EXIT_USAGE, f"error: {message} (python -m mtd.launch --help lists the arguments)\n")
+        self.exit(EXIT_USAGE,
+                  f"error: {message} (python -m mtd.launch --help lists the arguments)\n")
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:

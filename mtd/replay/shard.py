@@ -192,9 +192,9 @@ class ReplayShard:
     def _add(self, record: Mapping[str, np.ndarray], data: bytes | None) -> int:
         k = validate(record)
         self._check_compatible(k, record["image"].shape[1:], "record")
-        key = _key(record)
-        if key is not None and key in self._keys:  # a retried add: the episode is stored
-            return self._keys[key]
+        episode_key = _key(record)
+        if episode_key is not None and episode_key in self._keys:  # a retried add: stored
+            return self._keys[episode_key]
         eid = self._next_id
         path = None
         if self.directory is not None:
@@ -203,7 +203,7 @@ class ReplayShard:
         keep = _owned if data is None else _kept
         arrays = {key: keep(record[key]) for key in REQUIRED}
         self._next_id = eid + 1
-        self._insert(eid, arrays, _version(record), path, key)
+        self._insert(eid, arrays, _version(record), path, episode_key)
         return eid
 
     def _check_compatible(self, k: int, image_shape: tuple[int, ...], what: str) -> None:

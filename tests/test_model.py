@@ -416,9 +416,9 @@ def test_wide_linear_under_bf16_takes_the_transposed_copy_and_matches_nn_linear(
     assert calls == [] and small.weight.grad is not None
 
 
-def _fault_rounds(setup: str) -> list[int]:
-    """Minor page faults of 8 rounds of allocating, touching and freeing 64 MiB, in a fresh
-    interpreter after ``setup``."""
+def _fault_rounds(setup: str, rounds: int) -> list[int]:
+    """Minor page faults of ``rounds`` rounds of allocating, touching and freeing 64 MiB, in
+    a fresh interpreter after ``setup``."""
     code = (
         "import ctypes, resource, torch\n" + setup +
         "def faults():\n"
@@ -427,23 +427,27 @@ def _fault_rounds(setup: str) -> list[int]:
         "    x.fill_(1)\n"
         "    del x\n"
         "    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0\n"
-        "print(*[faults() for _ in range(8)])\n")
+        f"print(*[faults() for _ in range({rounds})])\n")
     return [int(v) for v in fresh_python(code).split()]
 
 
 def test_keep_freed_memory_reuses_freed_blocks_without_page_faults():
     """After keep_freed_memory a freed 64 MiB block is reused from the heap: once the heap
-    has it (the first round maps it, sometimes one more as the heap settles), allocating and
-    touching it again costs no page faults.
+    has settled, allocating and touching it again costs no page faults. The first round maps
+    the block; a small allocation that lands above a freed block can make the heap grow by
+    one more block, and it did up to twice more (2026-12-13, 25 runs: 1, 2 or 3 of the
+    rounds mapped, always among the first four; the test allowed 2 before, a flaky bound),
+    after which the blocks alternate and nothing faults.
     The setting before the 2026-12-13 fix (a trim threshold of 1 << 34, which ctypes masks
-    to 0: trim at every free) faults every round."""
+    to 0: trim at every free) faults in each of the first 8 rounds (until a small allocation
+    above the freed block stops the trimming: 9 rounds here)."""
     rounds = _fault_rounds("from mtd.model.precision import keep_freed_memory\n"
-                           "assert keep_freed_memory()\n")
+                           "assert keep_freed_memory()\n", 16)
     mapped = [r > 10_000 for r in rounds]  # the block faulted in afresh (16k 4-KiB pages)
-    assert mapped[0] and sum(mapped) <= 2 and sum(rounds[4:]) < 1000, rounds
+    assert mapped[0] and sum(mapped) <= 4 and sum(rounds[8:]) < 1000, rounds
     old = _fault_rounds("libc = ctypes.CDLL('libc.so.6')\n"
                         "libc.mallopt(-3, 1 << 30)\n"
-                        "libc.mallopt(-1, 1 << 34)\n")
+                        "libc.mallopt(-1, 1 << 34)\n", 8)
     assert min(old) > 10_000, old
 
 

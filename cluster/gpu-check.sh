@@ -15,12 +15,18 @@
 # 5. the fast path eager against the same under torch.compile (run.compile=true: encoder,
 #    decoder, the recurrent steps), interleaved in one process, and the compilation time.
 #
-# Each step has its own time limit, so a hang costs that step only; every step's output
+# Each step has its own time limit, so a hang costs that step only, and all steps share one
+# budget (MTD_CHECK_BUDGET seconds from the start, 390 by default, under the device call's
+# 420 s): a step runs for at most what is left of it, and one that would get less than
+# MTD_CHECK_MIN_STEP seconds (20) is skipped and listed as such, so the script ends within
+# the budget with the most important steps (in the order above) done. Every step's output
 # goes to $OUT (default gpu-check-out/, outside runs/, which mtd.report reads as run
-# directories) as it is printed, and summary.txt lists which steps passed. Settings (environment): MTD_CHECK_DEVICE (cuda), MTD_CHECK_CONFIG (paper),
-# MTD_CHECK_TRAIN_CONFIG (the same), MTD_CHECK_REPEATS (20), MTD_CHECK_UPDATES (300),
-# MTD_CHECK_PREFILL (the config's), MTD_CHECK_COMPILE (1; 0 skips step 5),
-# MTD_CHECK_LIMIT (seconds per step, 150), MTD_CHECK_WHEELS (.whl), PYTHON (python3).
+# directories) as it is printed, and summary.txt lists which steps passed; the script fails
+# when any step failed or was skipped. Settings (environment): MTD_CHECK_DEVICE (cuda),
+# MTD_CHECK_CONFIG (paper), MTD_CHECK_TRAIN_CONFIG (the same), MTD_CHECK_REPEATS (20),
+# MTD_CHECK_UPDATES (300), MTD_CHECK_PREFILL (the config's), MTD_CHECK_COMPILE (1; 0 skips
+# step 5), MTD_CHECK_LIMIT (seconds per step, 150), MTD_CHECK_BUDGET (390),
+# MTD_CHECK_MIN_STEP (20), MTD_CHECK_WHEELS (.whl), PYTHON (python3).
 # tests/test_gpu_check.py runs it on CPU with the test and tiny presets.
 set -u -o pipefail
 cd "$(dirname "$0")/.."
@@ -34,6 +40,9 @@ UPDATES=${MTD_CHECK_UPDATES:-300}
 PREFILL=${MTD_CHECK_PREFILL:-}
 COMPILE=${MTD_CHECK_COMPILE:-1}
 LIMIT=${MTD_CHECK_LIMIT:-150}
+BUDGET=${MTD_CHECK_BUDGET:-390}
+MIN_STEP=${MTD_CHECK_MIN_STEP:-20}
+DEADLINE=$(( $(date +%s) + BUDGET ))
 PY=${PYTHON:-python3}
 mkdir -p "$OUT"
 : >"$OUT/summary.txt"
@@ -48,11 +57,17 @@ fi
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 
 step() {  # step NAME COMMAND...: runs it under the time limit, output to $OUT/NAME.txt
-    local name=$1 rc start
+    local name=$1 rc start limit
     shift
-    echo "== $name: $*" | tee "$OUT/$name.txt"
     start=$(date +%s)
-    timeout "$LIMIT" "$@" 2>&1 | tee -a "$OUT/$name.txt"
+    limit=$(( DEADLINE - start ))
+    if [ "$limit" -gt "$LIMIT" ]; then limit=$LIMIT; fi
+    if [ "$limit" -lt "$MIN_STEP" ]; then
+        echo "$name: skipped, ${limit} s left of the ${BUDGET} s budget" | tee -a "$OUT/summary.txt"
+        return
+    fi
+    echo "== $name (limit ${limit} s): $*" | tee "$OUT/$name.txt"
+    timeout "$limit" "$@" 2>&1 | tee -a "$OUT/$name.txt"
     rc=$?
     echo "$name: exit $rc in $(( $(date +%s) - start )) s" | tee -a "$OUT/summary.txt"
 }

@@ -29,6 +29,7 @@ def test_gpu_check_script_runs_every_step_on_cpu(tmp_path):
                                                         "profile"]
     assert all(" exit 0 in " in line for line in summary), summary
     learner = (tmp_path / "learner.txt").read_text()
+    assert learner.startswith("== learner (limit 150 s): ")  # the default 390 s budget
     assert "fp32 eager" in learner and "fast path" in learner and "speed-up" in learner
     assert "phases of one fast-path update" in (tmp_path / "profile.txt").read_text()
     figures = json.loads((tmp_path / "training.json").read_text())
@@ -49,6 +50,22 @@ def test_gpu_check_script_fails_when_a_step_fails(tmp_path):
     assert proc.returncode != 0
     summary = (tmp_path / "summary.txt").read_text()
     assert "versions: exit 0" in summary and "learner: exit 0" not in summary
+
+
+def test_gpu_check_script_skips_the_steps_its_budget_cannot_hold(tmp_path):
+    # the device call's timeout is 420 s and five steps of 150 s would not fit: steps share
+    # one budget, and a step that would get less than MTD_CHECK_MIN_STEP seconds is skipped
+    env = dict(os.environ, OUT=str(tmp_path), PYTHON=sys.executable, MTD_CHECK_DEVICE="cpu",
+               MTD_CHECK_CONFIG="test", MTD_CHECK_BUDGET="0",
+               MTD_CHECK_WHEELS=str(tmp_path / "no-wheels"))
+    proc = subprocess.run(["bash", str(ROOT / "cluster" / "gpu-check.sh")], env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    summary = (tmp_path / "summary.txt").read_text().splitlines()
+    assert [line.split(":")[0] for line in summary] == ["versions", "learner", "training",
+                                                        "profile", "compile"]
+    assert all(" skipped, " in line and "of the 0 s budget" in line for line in summary)
+    assert not (tmp_path / "learner.txt").exists()
 
 
 def test_training_benchmark_refuses_bad_arguments_and_says_why(capsys, one_thread):

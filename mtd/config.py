@@ -135,6 +135,9 @@ class RunConfig:
     ratio_tolerance: float = 0.05  # rate limiter tolerance (fraction of the target ratio)
     eval_every: int = 0  # greedy evaluation episodes every N updates (0: none)
     eval_episodes: int = 1
+    # greedy acting takes the actor's mode on a sampled latent (DreamerV2's evaluation,
+    # eval_state_mean: False); true: on the posterior's mode, deterministic
+    eval_state_mean: bool = False
 
 
 @dataclass

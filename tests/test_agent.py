@@ -390,21 +390,25 @@ def test_policy_matches_agent_policy_given_the_same_weights(precision, fused_nor
 
 
 def test_sampled_actions_follow_the_actor_and_greedy_ones_are_its_mode():
-    agent = _agent(seed=2)
-    with torch.no_grad():  # a peaked, far from uniform actor
-        last = [m for m in agent.actor.modules() if isinstance(m, torch.nn.Linear)][-1]
-        last.weight.mul_(40.0)
     n = 4000
     one = _obs(np.random.default_rng(0), 1, [True])
     obs = {k: np.repeat(v, n, axis=0) for k, v in one.items()}  # one observation, n envs
     task = torch.as_tensor(obs["task"])
-    for greedy in (False, True):
+    for greedy, state_mean in ((False, False), (True, False), (True, True)):
+        agent = _agent(f"run.eval_state_mean={str(state_mean).lower()}", seed=2)
+        with torch.no_grad():  # a peaked, far from uniform actor
+            last = [m for m in agent.actor.modules() if isinstance(m, torch.nn.Linear)][-1]
+            last.weight.mul_(40.0)
         acts, state = agent.policy(obs, None, greedy=greedy)
         with torch.no_grad():
             logits = agent.actor(torch.cat([state["deter"], state["stoch"], task], -1))
-        if greedy:
+        latents = len(np.unique(state["stoch"].numpy(), axis=0))
+        if greedy:  # the actor's mode, on a sampled latent unless run.eval_state_mean
             assert np.array_equal(acts, logits.argmax(-1).numpy())
-            assert len(set(acts.tolist())) == 1  # the same observation, the same modes
+            if state_mean:  # the same observation, the same modes
+                assert latents == 1 and len(set(acts.tolist())) == 1
+            else:  # DreamerV2's evaluation (eval_state_mean: False)
+                assert latents > 1 and len(set(acts.tolist())) > 1
             continue
         # each env samples its own latent and then its action from pi(. | h, z, tau)
         probs = torch.softmax(logits.double(), -1).mean(0).numpy()
@@ -446,7 +450,7 @@ def test_sampling_and_log_probabilities_run_in_float32_under_bf16(monkeypatch):
 
 
 def test_is_first_resets_the_latent_and_previous_action():
-    agent = _agent()
+    agent = _agent("run.eval_state_mean=true")  # greedy acting without sampling
     agent.train_step(_batch())
     rng = np.random.default_rng(0)
     state = None
@@ -463,7 +467,7 @@ def test_is_first_resets_the_latent_and_previous_action():
 
 
 def test_get_and_set_weights():
-    agent = _agent()
+    agent = _agent("run.eval_state_mean=true")
     w = agent.get_weights()
     assert all(isinstance(v, np.ndarray) for v in w.values())
     assert all(v.dtype == np.float32 for k, v in w.items() if k != "_version")
@@ -477,7 +481,7 @@ def test_get_and_set_weights():
     snapshot = {k: v.copy() for k, v in w.items()}
     agent.train_step(_batch())
     assert all(np.array_equal(w[k], snapshot[k]) for k in w)  # a copy, not a view
-    other = _agent(seed=5)
+    other = _agent("run.eval_state_mean=true", seed=5)  # greedy acting: no sampling
     other.set_weights(agent.get_weights())
     obs = _obs(np.random.default_rng(0), 3, [True] * 3)
     assert np.array_equal(agent.policy(obs, None, greedy=True)[0],

@@ -215,7 +215,8 @@ class Agent:
         """Batched acting, see :mod:`mtd.model.policy`: obs ``image`` (B, H, W, 3) uint8,
         ``task`` (B, K) one-hot, ``is_first`` (B,) bool -> actions (B,) int64 and the state."""
         return policy_step(self.wm.encoder, self.wm.rssm, self.actor, obs, state, greedy,
-                           self.act_generator, self.device, self.precision)
+                           self.act_generator, self.device, self.precision,
+                           self.cfg.run.eval_state_mean)
 
     def _actor_side(self) -> dict[str, torch.Tensor]:
         return actor_side_state(self.wm.encoder, self.wm.rssm, self.actor)

@@ -4,8 +4,13 @@ One step for a batch of B envs, given the observation x_t and the carried state
 ``(h_{t-1}, z_{t-1}, a_{t-1})``:
 
     h_t = GRU(h_{t-1}, [z_{t-1}, a_{t-1}])     (state and action zeroed where is_first)
-    z_t ~ q(z | h_t, embed(x_t), tau_t)         (the mode when greedy)
+    z_t ~ q(z | h_t, embed(x_t), tau_t)         (the mode when greedy and run.eval_state_mean)
     a_t ~ pi(a | h_t, z_t, tau_t)               (the mode when greedy)
+
+Greedy acting (evaluation) is DreamerV2's: the actor's mode on a sampled latent
+(``eval_state_mean: False`` there and in ``run.eval_state_mean`` here); with
+``run.eval_state_mean: true`` the latent is the posterior's mode too, which makes greedy
+acting deterministic.
 
 matching the world model's training convention (the action stored at step t is the one that
 led to x_t). Acting runs without autograd, with the networks under the agent's precision policy
@@ -66,9 +71,10 @@ def to_tensor(x, dtype, device) -> torch.Tensor:
 @torch.no_grad()
 def policy_step(encoder: nn.Module, rssm: RSSM, actor: nn.Module, obs: Mapping[str, np.ndarray],
                 state: dict | None, greedy: bool, generator: torch.Generator,
-                device: torch.device, precision: Precision | None = None
-                ) -> tuple[np.ndarray, dict]:
-    """One acting step (see the module docstring). Returns actions (B,) int64 and the state."""
+                device: torch.device, precision: Precision | None = None,
+                state_mean: bool = False) -> tuple[np.ndarray, dict]:
+    """One acting step (see the module docstring). Returns actions (B,) int64 and the state.
+    ``greedy``: the actor's mode; ``greedy and state_mean``: the posterior's mode as well."""
     image = to_tensor(obs["image"], np.uint8, device)
     task = to_tensor(obs["task"], np.float32, device)
     first = to_tensor(obs["is_first"], np.bool_, device)
@@ -85,7 +91,7 @@ def policy_step(encoder: nn.Module, rssm: RSSM, actor: nn.Module, obs: Mapping[s
         embed = encoder(preprocess_images(image, channels_last=True))
         h = rssm.transition(h, z, rssm.action_input(prev, keep)).float()
         logits = rssm.posterior_logits(h, rssm.posterior_input(embed, task)).float()
-        noise = None if greedy else uniform(logits.shape[:-1], generator, device)
+        noise = None if greedy and state_mean else uniform(logits.shape[:-1], generator, device)
         z = rssm.sample(logits, noise).float()
         logits_a = actor(torch.cat([h, z, task], -1)).float()
     action = sample_index(logits_a, None if greedy else uniform((B,), generator, device))
@@ -119,6 +125,7 @@ class Policy:
             self.rssm.reset_split()
         self.generator = torch.Generator("cpu").manual_seed(seed + ACT_SEED_OFFSET)
         self.precision = resolve_precision(cfg.run.precision, self.device, cfg.model)
+        self.state_mean = cfg.run.eval_state_mean
         if self.precision.dtype is not None:
             store_products_in(self.precision, self.encoder, self.rssm, self.actor)
         self.version = -1
@@ -137,7 +144,7 @@ class Policy:
     def __call__(self, obs: Mapping[str, np.ndarray], state: dict | None,
                  greedy: bool = False) -> tuple[np.ndarray, dict]:
         return policy_step(self.encoder, self.rssm, self.actor, obs, state, greedy,
-                           self.generator, self.device, self.precision)
+                           self.generator, self.device, self.precision, self.state_mean)
 
 
 def store_products_in(precision: Precision, *modules: nn.Module) -> None:

@@ -66,7 +66,7 @@ class ModelConfig:
     stoch: int = 32  # number of categorical latents
     classes: int = 32  # classes per categorical latent
     act: str = "elu"  # activation
-    norm: str = "layer"  # "layer" or "none"
+    norm: str = "layer"  # "layer" or "none" (the GRU keeps its LayerNorm, as DreamerV2's)
     cnn_depth: int = 48  # encoder / decoder base channels
     encoder_kernels: tuple[int, ...] = (4, 4, 4, 4)
     decoder_kernels: tuple[int, ...] = (5, 5, 6, 6)

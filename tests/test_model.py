@@ -38,6 +38,16 @@ def _inputs(B=3, L=7, K=3, A=6, E=10, seed=0):
     return embed, action, first, task
 
 
+def test_the_gru_is_normalised_whatever_model_norm_says():
+    """DreamerV2 builds ``GRUCell(deter, norm=True)`` whatever its RSSM's ``norm``; so do we,
+    while ``norm: none`` drops the other LayerNorms."""
+    for norm in ("layer", "none"):
+        r = _rssm(norm=norm)
+        assert isinstance(r.gru.norm, torch.nn.LayerNorm) and r.gru.norm.normalized_shape == (48,)
+        assert isinstance(r.img_in_norm, torch.nn.LayerNorm) == (norm == "layer")
+        assert isinstance(r.post_norm, torch.nn.LayerNorm) == (norm == "layer")
+
+
 def test_dreamerv2_encoder_decoder_shapes():
     enc = Encoder((64, 64, 3), 48, (4, 4, 4, 4))
     assert enc.out_dim == 1536  # 2 x 2 x 384

@@ -81,7 +81,7 @@ class RSSM(nn.Module):
         self.img_in_stoch = nn.Linear(zdim, hidden)
         self.img_in_action = nn.Embedding(num_actions, hidden)
         self.img_in_norm = norm_layer(norm, hidden)
-        self.gru = GRUCell(hidden, deter, norm=norm == "layer")
+        self.gru = GRUCell(hidden, deter)  # normalised whatever `norm` says, as DreamerV2's
         if prior:  # p(z | h); the acting policy (posterior only) leaves it out
             self.prior_hidden = nn.Linear(deter, hidden)
             self.prior_norm = norm_layer(norm, hidden)

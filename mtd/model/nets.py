@@ -608,17 +608,17 @@ class GRUCell(nn.Module):
     ``h' = u * cand + (1 - u) * h``. The gate arithmetic and the state stay in float32 under
     autocast (only the matrix product runs in 16 bits). x (N, inp), h (N, size) -> (N, size)."""
 
-    def __init__(self, inp: int, size: int, norm: bool = True, update_bias: float = -1.0):
+    def __init__(self, inp: int, size: int, update_bias: float = -1.0):
         super().__init__()
         self.size = size
         self.update_bias = update_bias
         self.linear = nn.Linear(inp + size, 3 * size)
-        self.norm = nn.LayerNorm(3 * size, eps=LN_EPS) if norm else nn.Identity()
+        self.norm = nn.LayerNorm(3 * size, eps=LN_EPS)  # always, as DreamerV2's RSSM builds it
 
     def forward(self, x: torch.Tensor, h: torch.Tensor, linear=None) -> torch.Tensor:
         """``linear`` replaces :attr:`linear` (a :class:`DeferredLinear` inside a loop)."""
         parts = (linear or self.linear)(torch.cat([x, h.to(x.dtype)], -1))
-        if isinstance(self.norm, nn.LayerNorm) and rollout_fusable(parts):
+        if rollout_fusable(parts):
             return gru_gates(parts, self.norm, self.update_bias, h)  # same math, one pass
         parts = self.norm(parts.float())
         reset, cand, update = parts.chunk(3, -1)

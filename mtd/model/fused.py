@@ -61,11 +61,15 @@ _NUMBA: bool | None = None
 
 
 def _kernels() -> SimpleNamespace:
-    """numba and the kernel modules, imported (and compiled) on first use."""
+    """numba and the kernel modules, imported on first use (after
+    :func:`mtd.model.kernel_cache.ensure` has put them in numba's cache)."""
     global _KERNELS
     if _KERNELS is None:
         import numba
 
+        from mtd.model import kernel_cache
+
+        kernel_cache.ensure()
         from mtd.model import image_kernels, layout_kernels, ln_elu_kernels, step_kernels
 
         _KERNELS = SimpleNamespace(numba=numba, ln_elu=ln_elu_kernels, step=step_kernels,

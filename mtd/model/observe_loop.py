@@ -51,6 +51,9 @@ def enabled() -> bool:
 def _k():
     global _KERNELS
     if _KERNELS is None:
+        from mtd.model import kernel_cache
+
+        kernel_cache.ensure()
         from mtd.model import loop_kernels
 
         _KERNELS = loop_kernels

@@ -138,3 +138,36 @@ def test_ensure_compiles_in_children_then_loads_and_falls_back_with_a_warning(tm
                          timeout=120, env=off)
     assert run.returncode == 0, run.stderr[-2000:]
     assert run.stdout.split()[-1] == "1"
+
+
+def test_processes_starting_together_compile_once(tmp_path):
+    """Two fresh interpreters on one empty cache (as Ray actors starting together): the file
+    lock lets one of them compile, the other finds the kernel cached, and both load it."""
+    code = textwrap.dedent("""
+        import json
+        import numpy as np
+        from mtd.model import kernel_cache as kc
+        kc.SIGNATURES = {"image_kernels": {"preprocess_bf16": ("b2 h2",)}}
+        kc.ensure()
+        from mtd.model import image_kernels as ik
+        ik.preprocess_bf16(np.zeros((2, 6), np.uint8), np.zeros((2, 6), np.uint16))
+        d = ik.preprocess_bf16.stats
+        print(json.dumps([kc.missing(), sum(d.cache_hits.values()),
+                          sum(d.cache_misses.values())]))
+    """)
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"), MTD_NUMBA_PRECOMPILE_LOG="1")
+    env.pop("MTD_NUMBA_PRECOMPILE", None)
+    procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = []
+    try:
+        for p in procs:
+            outs.append(p.communicate(timeout=300))
+    finally:
+        for p in procs:
+            p.kill()
+    assert [p.returncode for p in procs] == [0, 0], [e[-2000:] for _, e in outs]
+    assert [json.loads(o.strip().splitlines()[-1]) for o, _ in outs] == [[[], 1, 0]] * 2
+    compiled = [e.count("mtd: compiled the numba kernels image_kernels.preprocess_bf16")
+                for _, e in outs]
+    assert sorted(compiled) == [0, 1]

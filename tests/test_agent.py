@@ -307,6 +307,44 @@ def test_checkpoint_round_trip_is_bit_exact(tmp_path):
             assert all(torch.equal(sa[k], sb[k]) for k in sa)
 
 
+@pytest.mark.parametrize("precision,preset", [("fp32", "test"), ("bf16", "laptop")])
+def test_same_seed_gives_the_same_updates_in_another_process(precision, preset, monkeypatch):
+    """Two updates of a seeded agent on a fixed batch give bit-identical metrics here and in
+    a fresh interpreter, with every fused kernel applying (size thresholds lowered). The seed
+    fixes initialisation and noise, and both processes run numba's cached kernels. The bf16
+    case at laptop size is where a process that compiled the kernels itself differed from
+    one that loaded them (docs/model.md): with ``MTD_NUMBA_PRECOMPILE=0`` and an empty
+    ``NUMBA_CACHE_DIR`` this test fails."""
+    import json
+
+    from mtd.model import fused
+
+    try:
+        from model_helpers import fresh_python
+    except ImportError:  # tests imported as a package
+        from tests.model_helpers import fresh_python
+
+    monkeypatch.setattr(fused, "MIN_ELEMENTS", 1)
+    overrides = [f"run.precision={precision}"] + (SMALL if preset == "test" else [])
+    img = IMG if preset == "test" else (64, 64, 3)
+    setup = f"""
+from mtd.config import load_config
+from mtd.model import Agent, random_batch
+cfg = load_config({preset!r}, {overrides!r})
+agent = Agent(cfg, {K}, {A}, {img!r}, device="cpu", seed=0)
+batch = random_batch(cfg.replay.batch, cfg.replay.length, {K}, {A}, {img!r}, seed=0)
+"""
+    there = json.loads(fresh_python(
+        "import json, torch\ntorch.set_num_threads(1)\nfrom mtd.model import fused\n"
+        "fused.MIN_ELEMENTS = 1\n" + setup +
+        "print(json.dumps([agent.train_step(batch) for _ in range(2)]))").strip().splitlines()[-1])
+    scope = {}
+    exec(setup, scope)
+    here = [scope["agent"].train_step(scope["batch"]) for _ in range(2)]
+    assert here == there
+    assert here[0] != here[1]
+
+
 def test_checkpoint_restores_global_rng_states(tmp_path):
     a = _agent()
     torch.manual_seed(5)

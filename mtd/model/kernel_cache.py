@@ -24,7 +24,8 @@ process per CPU (up to 4), which compile them into the cache. It holds a file lo
 cache folder meanwhile, so that processes starting together (Ray actors) compile once. The
 calling process then loads the kernels like any other. Children that fail, or that leave a
 signature uncached, leave the old behaviour (compile in process) with a warning.
-``MTD_NUMBA_PRECOMPILE=0`` turns this off.
+``MTD_NUMBA_PRECOMPILE=0`` turns this off; ``MTD_NUMBA_PRECOMPILE_LOG=1`` prints to stderr
+which kernels the children compiled and how long it took.
 
 It reads numba's cache internals (``Dispatcher._cache``, the index of its cache file); with
 a numba version that lacks them, :func:`missing` raises and :func:`ensure` warns and falls

@@ -151,11 +151,15 @@ def _cached(dispatcher, sig: tuple) -> bool:
     return data_name is not None and os.path.exists(os.path.join(cache.cache_path, data_name))
 
 
+def _uncached(which: list[Kernel] | None = None) -> list[tuple[Kernel, str]]:
+    return [(kernel, sig) for kernel, sig, d, types in dispatchers(which)
+            if not _cached(d, types)]
+
+
 def missing(which: list[Kernel] | None = None) -> list[str]:
     """``module.kernel(signature)`` for each signature of the kernels ``which`` (all by
     default) that numba's cache does not hold."""
-    return [f"{m}.{k}({sig})" for (m, k), sig, d, types in dispatchers(which)
-            if not _cached(d, types)]
+    return [f"{m}.{k}({sig})" for (m, k), sig in _uncached(which)]
 
 
 def compile_all(which: list[Kernel] | None = None) -> int:
@@ -240,10 +244,6 @@ def _warn(what: str) -> None:
                   "numba's cache (docs/model.md)", stacklevel=4)
 
 
-def _todo() -> list[Kernel]:
-    return sorted({tuple(name.split("(")[0].split(".")) for name in missing()})
-
-
 def _ensure() -> None:
     try:
         if not missing():
@@ -259,7 +259,7 @@ def _ensure() -> None:
         folder.mkdir(parents=True, exist_ok=True)
         lock = open(folder / "mtd-precompile.lock", "w")
         fcntl.flock(lock, fcntl.LOCK_EX)  # another process may be compiling them now
-        todo = _todo()
+        todo = sorted({kernel for kernel, _ in _uncached()})
         if todo:
             _compile_in_children(todo)
             left = missing()

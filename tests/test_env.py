@@ -171,6 +171,38 @@ def test_constructor_seed_and_unseeded_resets_continue_deterministically():
         assert np.array_equal(o1["image"], o2["image"]) and i1["assigned"] == i2["assigned"]
 
 
+def test_a_reset_seed_overrides_the_constructor_seed_for_good():
+    """reset(seed=7) on an env built with seed=4 gives seed 7's stream from then on; the
+    constructor's seed is not applied at a later unseeded reset (it used to be)."""
+    worlds = []
+    for env in (MultiTaskCrafter(seed=4, area=(16, 16)), MultiTaskCrafter(area=(16, 16))):
+        env.reset(seed=7)
+        worlds.append([env.reset()[0]["image"] for _ in range(2)])
+    assert all(np.array_equal(a, b) for a, b in zip(*worlds))
+    first_of_4 = MultiTaskCrafter(seed=4, area=(16, 16)).reset()[0]["image"]
+    assert not np.array_equal(worlds[0][0], first_of_4)
+
+
+def test_non_square_images_match_the_observation_space():
+    env = MultiTaskCrafter(area=(16, 16), size=(64, 48))
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space["image"].shape == obs["image"].shape == (48, 64, 3)
+    assert env.observation_space.contains(obs)
+    assert env.observation_space.contains(env.step(0)[0])
+
+
+@pytest.mark.parametrize("bad", [-1, 17, 2.9, "noop", None])
+def test_out_of_range_actions_are_refused_before_the_world_moves(bad):
+    env = MultiTaskCrafter(area=(16, 16))
+    env.reset(seed=0)
+    env.step(0)
+    with pytest.raises(ValueError, match=r"action must be an integer in \[0, 17\)"):
+        env.step(bad)
+    assert env._env._step == env._steps == 1  # neither counter moved
+    env.step(np.int64(16))  # numpy integers are actions
+    assert env._steps == 2
+
+
 def test_first_assignment_uniform_and_custom_distribution():
     env = MultiTaskCrafter(area=(16, 16))
     firsts = [env.reset(seed=s)[1]["assigned"] for s in range(660)]
@@ -193,6 +225,9 @@ def test_bad_constructor_args():
         MultiTaskCrafter(length=0)
     with pytest.raises(ValueError, match="render_mode"):
         MultiTaskCrafter(render_mode="human")
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="health_reward must be a finite number"):
+            MultiTaskCrafter(health_reward=bad)
 
 
 def test_health_reward_scales_shaping():

@@ -1,6 +1,7 @@
 """The tiny multi-task grid world keeps Multi-Task Crafter's interface and rules."""
 
 import numpy as np
+import pytest
 from gymnasium.utils.env_checker import check_env
 
 from mtd.config import load_config
@@ -13,6 +14,36 @@ LEFT, RIGHT, UP, DOWN = 1, 2, 3, 4
 
 def test_check_env():
     check_env(TinyMultiTask(), skip_render_check=True)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"num_task": 2}, "unexpected keyword argument 'num_task'"),
+    ({"length": 0}, "length must be a positive number"),
+    ({"grid": 2, "num_tasks": 8}, "grid must be at least 3"),
+    ({"num_tasks": 9}, r"num_tasks must be in \[1, 8\]"),
+    ({"num_tasks": 0}, r"num_tasks must be in \[1, 8\]"),
+    ({"grid": 5, "size": (16, 16)}, "too small for a 5-cell room"),
+    ({"render_mode": "human"}, "render_mode"),
+])
+def test_bad_constructor_args(kwargs, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        TinyMultiTask(**kwargs)
+
+
+def test_bad_actions_are_refused_before_the_agent_moves():
+    env = TinyMultiTask(length=10)
+    obs, _ = env.reset(seed=0)
+    for bad in (-1, 5, 1.0):
+        with pytest.raises(ValueError, match=r"action must be an integer in \[0, 5\)"):
+            env.step(bad)
+    assert env._steps == 0 and np.array_equal(env.step(0)[0]["image"], obs["image"])
+
+
+def test_a_reset_seed_overrides_the_constructor_seed():
+    a, b = TinyMultiTask(seed=4), TinyMultiTask()
+    a.reset(seed=7), b.reset(seed=7)
+    assert [a.reset()[1]["assigned"] for _ in range(20)] == [b.reset()[1]["assigned"]
+                                                            for _ in range(20)]
 
 
 def test_touching_objects_completes_tasks_and_reassigns():

@@ -10,9 +10,24 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import operator
+
 import numpy as np
 
-__all__ = ["TaskAssignment", "check_distribution"]
+__all__ = ["TaskAssignment", "check_action", "check_distribution"]
+
+
+def check_action(action, n: int) -> int:
+    """``action`` as an int in ``[0, n)``; anything else (a float, a negative index, a
+    number past the last action) is refused before the env changes."""
+    try:
+        a = operator.index(action)
+    except TypeError:
+        raise ValueError(f"action must be an integer in [0, {n}), got {action!r} "
+                         f"({type(action).__name__})") from None
+    if not 0 <= a < n:
+        raise ValueError(f"action must be an integer in [0, {n}), got {a}")
+    return a
 
 
 def check_distribution(p: Sequence[float] | None, k: int) -> np.ndarray:

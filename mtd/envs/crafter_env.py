@@ -28,7 +28,7 @@ import numpy as np
 from gymnasium import spaces
 
 from mtd.envs import worldgen
-from mtd.envs.assignment import TaskAssignment
+from mtd.envs.assignment import TaskAssignment, check_action
 from mtd.tasks import NUM_TASKS, TASKS
 
 __all__ = ["MultiTaskCrafter", "make_deterministic"]
@@ -67,6 +67,8 @@ class MultiTaskCrafter(gym.Env):
             raise ValueError(f"length must be a positive number of steps, got {length!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if not np.isfinite(float(health_reward)):
+            raise ValueError(f"health_reward must be a finite number, got {health_reward!r}")
         self.num_tasks = NUM_TASKS
         self._tasks = TaskAssignment(NUM_TASKS, assignment)
         self._length = int(length)
@@ -80,7 +82,8 @@ class MultiTaskCrafter(gym.Env):
         self.action_names = tuple(self._env.action_names)
         self.task_names = TASKS
         self.observation_space = spaces.Dict(
-            image=spaces.Box(0, 255, size + (3,), np.uint8),
+            # crafter renders (width, height) as an image of size[1] rows and size[0] columns
+            image=spaces.Box(0, 255, (size[1], size[0], 3), np.uint8),
             task=spaces.Box(0, 1, (NUM_TASKS,), np.uint8),
         )
         self.action_space = spaces.Discrete(len(self.action_names))
@@ -91,8 +94,10 @@ class MultiTaskCrafter(gym.Env):
     # -- gymnasium API ------------------------------------------------------------------------
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        if seed is None and self._default_seed is not None:
-            seed, self._default_seed = self._default_seed, None
+        # The constructor's seed stands for the first reset's; a seed given there wins.
+        if seed is None:
+            seed = self._default_seed
+        self._default_seed = None
         super().reset(seed=seed)
         # Every world seed comes from the env's RNG, so one seed fixes all later episodes too.
         self._env._seed = int(self.np_random.integers(2**31 - 1))
@@ -114,7 +119,7 @@ class MultiTaskCrafter(gym.Env):
     def step(self, action):
         if self._done:
             raise RuntimeError("step() called on a finished episode; call reset() first")
-        image, _, _, cinfo = self._env.step(int(action))
+        image, _, _, cinfo = self._env.step(check_action(action, len(self.action_names)))
         self._steps += 1
         achievements = cinfo["achievements"]
         unlocked = np.fromiter((achievements[name] > 0 for name in TASKS), bool, NUM_TASKS)

@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from mtd.envs.assignment import TaskAssignment
+from mtd.envs.assignment import TaskAssignment, check_action
 
 __all__ = ["TinyMultiTask"]
 
@@ -38,12 +38,19 @@ class TinyMultiTask(gym.Env):
 
     def __init__(self, num_tasks: int = 4, grid: int = 5, length: int = 24,
                  seed: int | None = None, size: Sequence[int] = (64, 64),
-                 assignment: Sequence[float] | None = None, render_mode: str | None = None,
-                 **_ignored):
-        if not 1 <= num_tasks <= min(8, 2 * grid - 2 + 4):
-            raise ValueError(f"num_tasks must be in [1, 8], got {num_tasks}")
-        if grid < 3:
-            raise ValueError(f"grid must be at least 3, got {grid}")
+                 assignment: Sequence[float] | None = None, render_mode: str | None = None):
+        if int(grid) < 3:
+            raise ValueError(f"grid must be at least 3 cells, got {grid!r}")
+        if not 1 <= int(num_tasks) <= 8:  # the 4 corners and the 4 middles of the walls
+            raise ValueError(f"num_tasks must be in [1, 8], got {num_tasks!r}")
+        if int(length) < 1:
+            raise ValueError(f"length must be a positive number of steps, got {length!r}")
+        if min(int(s) for s in size) // int(grid) < 5:
+            raise ValueError(f"size {tuple(size)!r} is too small for a {grid}-cell room: each "
+                             f"cell needs at least 5 pixels, i.e. size >= {5 * int(grid)}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        num_tasks, grid = int(num_tasks), int(grid)
         self.num_tasks = num_tasks
         self.task_names = tuple(f"touch_{c}" for c in
                                 ("red", "green", "blue", "yellow", "magenta", "cyan", "orange",
@@ -67,8 +74,10 @@ class TinyMultiTask(gym.Env):
         self._steps, self._done = 0, True
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        if seed is None and self._default_seed is not None:
-            seed, self._default_seed = self._default_seed, None
+        # The constructor's seed stands for the first reset's; a seed given there wins.
+        if seed is None:
+            seed = self._default_seed
+        self._default_seed = None
         super().reset(seed=seed)
         self._pos = np.array([self._grid // 2, self._grid // 2])
         self._tasks.reset(self.np_random)
@@ -82,8 +91,9 @@ class TinyMultiTask(gym.Env):
     def step(self, action):
         if self._done:
             raise RuntimeError("step() called on a finished episode; call reset() first")
+        move = _MOVES[check_action(action, len(_MOVES))]
         self._steps += 1
-        self._pos = np.clip(self._pos + _MOVES[int(action)], 0, self._grid - 1)
+        self._pos = np.clip(self._pos + move, 0, self._grid - 1)
         here = np.all(self._objects == self._pos, axis=1)
         completed_now, acted_under = self._tasks.update(here, self.np_random)
         rewards = completed_now.astype(np.float32)

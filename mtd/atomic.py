@@ -12,7 +12,7 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_write_bytes", "fsync_dir"]
+__all__ = ["atomic_write_bytes", "fsync_dir", "make_dirs"]
 
 
 def fsync_dir(directory: str | os.PathLike) -> None:
@@ -29,6 +29,24 @@ def fsync_dir(directory: str | os.PathLike) -> None:
         os.close(fd)
 
 
+def make_dirs(directory: str | os.PathLike) -> Path:
+    """``mkdir -p`` whose new directories survive a crash: each one created is fsynced into
+    its parent (a file fsynced into a directory whose own entry was never made durable can
+    vanish with it). Returns the path."""
+    directory = Path(directory)
+    missing = []
+    d = directory
+    while not d.is_dir():
+        missing.append(d)
+        if d.parent == d:
+            break
+        d = d.parent
+    for d in reversed(missing):
+        d.mkdir(exist_ok=True)
+        fsync_dir(d.parent)
+    return directory
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, mode: int = 0o644,
                        tmp_prefix: str | None = None, tmp_suffix: str = ".tmp") -> Path:
     """Writes ``data`` to ``path`` atomically (creating the directory); returns the path.
@@ -38,7 +56,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, mode: int = 0o64
     file, so a directory scan can recognise (and clean up) what a killed writer left.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_dirs(path.parent)
     prefix = tmp_prefix if tmp_prefix is not None else f".{path.name}."
     fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=tmp_suffix, dir=path.parent)
     try:

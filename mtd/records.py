@@ -244,11 +244,29 @@ def _array_bytes(obj) -> int:
     return 0
 
 
+def _check_keys(obj, where: str) -> None:
+    """Refuses what :func:`decode` would refuse: map keys other than strings."""
+    if isinstance(obj, Mapping):
+        for key, value in obj.items():
+            if not isinstance(key, str):
+                raise TypeError(f"cannot encode {where}: map key {key!r} is a "
+                                f"{type(key).__name__}; keys must be strings")
+            _check_keys(value, f"{where}[{key!r}]")
+    elif isinstance(obj, (list, tuple)):
+        for i, value in enumerate(obj):
+            _check_keys(value, f"{where}[{i}]")
+
+
 def encode(record: Mapping[str, Any]) -> bytes:
-    """Record (any dict of arrays, numbers and strings) -> bytes.
+    """Record (any dict with string keys of arrays, numbers, strings, lists and such dicts)
+    -> bytes; anything :func:`decode` would not read back is a ``TypeError``.
 
     The packer's buffer starts at the arrays' size: grown by doubling from msgpack's default,
     a 9.9 MB batch took 19 ms to encode against 11 ms pre-sized (same bytes; docs/runtime.md)."""
+    if not isinstance(record, Mapping):
+        raise TypeError(f"cannot encode a {type(record).__name__}: a record is a dict with "
+                        "string keys")
+    _check_keys(record, "record")
     packer = msgpack.Packer(default=_default, use_bin_type=True,
                             buf_size=_array_bytes(record) + 65536)
     body = packer.pack(dict(record))
@@ -258,7 +276,8 @@ def encode(record: Mapping[str, Any]) -> bytes:
 def decode(data: bytes) -> dict[str, Any]:
     """bytes -> record; raises :class:`RecordError` on truncated or corrupt bytes.
 
-    Arrays are read-only views of the decoded buffer (no copy).
+    Each array is a read-only view of the bytes msgpack hands over for it (msgpack copies
+    every ext payload out of ``data``: one copy per array, and ``data`` is not kept).
     """
     data = memoryview(data)
     if len(data) < _HEADER.size:

@@ -42,7 +42,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from mtd import metrics
-from mtd.atomic import atomic_write_bytes
+from mtd.atomic import atomic_write_bytes, fsync_dir, make_dirs
 from mtd.tasks import TASKS
 
 __all__ = [
@@ -142,9 +142,12 @@ class StatsWriter:
 
     def __init__(self, path: str | os.PathLike, fsync: bool = False):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        make_dirs(self.path.parent)
         self._fsync = fsync
+        new = not self.path.exists()
         self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_APPEND, 0o644)
+        if new:
+            fsync_dir(self.path.parent)
         _cut_torn_tail(self._fd)
         self.lines = 0
 

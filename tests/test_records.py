@@ -97,6 +97,19 @@ def test_codec_refuses_object_arrays():
         encode({"x": np.array([object()])})
 
 
+@pytest.mark.parametrize("bad, match", [
+    ({"a": {0: 1}}, r"record\['a'\]: map key 0 is a int"),
+    ({"a": [1, {b"k": 2}]}, r"record\['a'\]\[1\]: map key b'k'"),
+    ({1.5: 2}, "map key 1.5 is a float"),
+    ([np.zeros(2)], "cannot encode a list"),
+])
+def test_codec_refuses_what_decode_would_not_read(bad, match):
+    """Only dicts with string keys are encoded: decode's strict map keys would call any other
+    bytes corrupt."""
+    with pytest.raises(TypeError, match=match):
+        encode(bad)
+
+
 @pytest.mark.parametrize("cut", [0, 3, 9, 100, -1])
 def test_truncated_bytes(cut):
     data = encode(random_record())

@@ -334,3 +334,20 @@ def test_atomic_write_that_fails_early_closes_its_file(tmp_path, monkeypatch):
             atomic.atomic_write_bytes(path, b"new")
     assert len(os.listdir("/proc/self/fd")) == open_fds  # no descriptor left open
     assert path.read_bytes() == b"old" and os.listdir(tmp_path) == ["state.json"]
+
+
+def test_new_directories_are_fsynced_into_their_parents(tmp_path, monkeypatch):
+    """A file written into directories that did not exist survives a crash only if each new
+    directory's entry is made durable too: make_dirs fsyncs every parent it adds to."""
+    from mtd import atomic
+
+    synced = []
+    real = atomic.fsync_dir
+    monkeypatch.setattr(atomic, "fsync_dir", lambda d: (synced.append(Path(d)), real(d)))
+    (tmp_path / "a").mkdir()
+    atomic.atomic_write_bytes(tmp_path / "a" / "b" / "c" / "f.bin", b"x")
+    assert synced == [tmp_path / "a", tmp_path / "a" / "b", tmp_path / "a" / "b" / "c"]
+    assert (tmp_path / "a" / "b" / "c" / "f.bin").read_bytes() == b"x"
+    synced.clear()
+    atomic.make_dirs(tmp_path / "a" / "b")  # nothing new: nothing to sync
+    assert synced == []

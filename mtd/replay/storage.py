@@ -15,7 +15,7 @@ import re
 import warnings
 from pathlib import Path
 
-from mtd.atomic import atomic_write_bytes
+from mtd.atomic import atomic_write_bytes, make_dirs
 from mtd.records import decode, encode, validate
 
 __all__ = ["SUFFIX", "episode_path", "scan", "write_episode", "write_encoded", "read_episode",
@@ -39,7 +39,7 @@ def scan(directory: Path) -> list[tuple[int, Path]]:
     Files with other names are left alone and ignored.
     """
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
+    make_dirs(directory)
     found = []
     for entry in os.scandir(directory):
         name = entry.name
@@ -76,7 +76,8 @@ def write_encoded(directory: Path, episode_id: int, data: bytes) -> Path:
 def read_episode(path: Path) -> dict:
     """Decodes and validates one episode file.
 
-    Arrays are read-only views of the file's bytes (one buffer per episode, no copies).
+    Arrays are read-only, one buffer each (:func:`mtd.records.decode`); the file's bytes are
+    not kept.
 
     Raises:
         RecordError: truncated, corrupt (checksum) or invalid record.

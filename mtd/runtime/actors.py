@@ -24,6 +24,7 @@ import numpy as np
 import ray
 
 from mtd import runlog
+from mtd.atomic import make_dirs
 from mtd.config import config_from_dict, learner_threads
 from mtd.envs import make_env
 from mtd.loop import Collector
@@ -272,7 +273,7 @@ class Learner:
         torch.set_num_threads(learner_threads(self.cfg.run))
         self.run_dir = Path(run_dir)
         self.ckpt_dir = self.run_dir / runlog.CHECKPOINT_DIR
-        self.ckpt_dir.mkdir(parents=True, exist_ok=True)
+        make_dirs(self.ckpt_dir)
         self.coordinator, self.shards = coordinator, shards
         self.rng = np.random.default_rng(seed + 31 * _restarted())
         self.agent = Agent(self.cfg, spec["num_tasks"], spec["num_actions"],

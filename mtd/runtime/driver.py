@@ -28,6 +28,7 @@ import numpy as np
 import ray
 
 from mtd import runlog
+from mtd.atomic import make_dirs
 from mtd.config import Config, config_to_dict
 from mtd.runtime.actors import EnvActor, EvalActor, Learner, ShardActor
 from mtd.runtime.coordinator import Coordinator
@@ -164,7 +165,7 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
         updates = _learner_updates(run_dir)
         log(f"resuming {run_dir} at {state['env_steps']} env steps, {updates} updates")
     else:
-        run_dir.mkdir(parents=True, exist_ok=True)
+        make_dirs(run_dir)
         runlog.write_run_info(run_dir, runlog.make_run_info(
             strategy, seed, cfg, config_name, steps, spec["task_names"]))
         state, updates = {"env_steps": 0}, 0

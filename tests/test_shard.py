@@ -409,6 +409,9 @@ def test_sample_argument_errors():
             shard.sample(2, bad, "nr")
     with pytest.raises(ValueError, match="unknown strategy 'nope'.*valid names: nr"):
         shard.sample(2, 2, "nope")
+    for bad in (1, np.random.RandomState(0)):
+        with pytest.raises(ValueError, match="rng must be a numpy.random.Generator"):
+            shard.sample(2, 2, "nr", rng=bad)
 
 
 def test_same_seed_same_samples_and_external_rng():

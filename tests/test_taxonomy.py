@@ -160,6 +160,38 @@ def test_custom_without_pafc_warns():
         assert parse_strategy("") == frozenset()
 
 
+def test_a_frozenset_without_pafc_warns_once():
+    """A frozenset is taken as parsed, but one that parse_strategy never saw is still warned
+    about (design section 5), once."""
+    from mtd.replay import taxonomy
+
+    taxonomy._WARNED.discard(frozenset({"FaFc"}))
+    with pytest.warns(UserWarning, match="custom strategy FaFc does not replay PaFc"):
+        allowed_table(frozenset({"FaFc"}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        allowed_table(frozenset({"FaFc"}))  # already warned
+        allowed_table(STRATEGIES["cpa"])
+    with pytest.warns(UserWarning):  # a parsed spec warns at every parse, as before
+        parse_strategy("FaFc")
+
+
+@pytest.mark.parametrize("assigned, completed, match", [
+    ([-1, 0, 0], np.zeros((3, 3), bool), r"task indices in \[0, 3\).*values -1 to 0"),
+    ([3, 0, 0], np.zeros((3, 3), bool), r"task indices in \[0, 3\).*values 0 to 3"),
+    ([1.9, 0, 0], np.zeros((3, 3), bool), "task indices.*float64"),
+    ([0, 0, 0], np.zeros(3, bool), r"completed must be an \(N, K\) bool array, got shape \(3,\)"),
+    ([0, 0, 0], np.full((3, 3), 0.5), r"completed must be an \(N, K\) bool array"),
+    ([0, 0], np.zeros((3, 3), bool), r"assigned must have shape \(3,\)"),
+])
+def test_event_helpers_refuse_bad_episodes(assigned, completed, match):
+    for call in (lambda: event_indices(assigned, completed),
+                 lambda: timings(assigned, completed, 0),
+                 lambda: candidates("aa", assigned, completed, 0)):
+        with pytest.raises(ValueError, match=match):
+            call()
+
+
 @pytest.mark.parametrize("spec", ["bogus", "nr+NaFc", "PaFc+XyZw", "PaFc,NaFc", "+PaFc"])
 def test_unknown_strategy_lists_valid_names(spec):
     with pytest.raises(ValueError) as info:

@@ -7,7 +7,8 @@
 ((16, 50, 64, 64, 3), (16,))
 
 Storage: each episode's record arrays are stored once (copied on :meth:`ReplayShard.add`,
-read-only; views of the decoded bytes on :meth:`ReplayShard.add_encoded` and on reload), next
+read-only; on :meth:`ReplayShard.add_encoded` and on reload the decoded arrays, each its own
+buffer, as :func:`mtd.records.decode` makes them), next
 to its per-task first-assignment and completion indices
 (:func:`mtd.replay.taxonomy.event_indices`, computed once at insert).
 Sampling reads only the windows it returns.
@@ -180,13 +181,13 @@ class ReplayShard:
 
     def add_encoded(self, data: bytes) -> int:
         """:meth:`add` for a record encoded with :func:`mtd.records.encode` (what the Ray env
-        actors send): decoded, validated, written to disk as the same bytes, and kept as
-        read-only views of them (no copy). Raises as :meth:`add`; corrupt or truncated bytes
+        actors send): decoded, validated, written to disk as the same bytes, and the decoded
+        read-only arrays kept (:func:`mtd.records.decode` copies each out of ``data``). Raises as :meth:`add`; corrupt or truncated bytes
         raise :class:`RecordError`."""
         if not isinstance(data, (bytes, bytearray, memoryview)):
             raise TypeError(f"add_encoded takes the bytes of mtd.records.encode(record), got "
                             f"{type(data).__name__}; use add() for a dict of arrays")
-        data = bytes(data)  # immutable: the stored arrays are views of it
+        data = bytes(data)  # the exact bytes the episode file gets
         return self._add(decode(data), data)
 
     def _add(self, record: Mapping[str, np.ndarray], data: bytes | None) -> int:
@@ -326,6 +327,9 @@ class ReplayShard:
                              f"{', '.join(VARIATIONS)}")
         if self.num_episodes == 0:
             raise ValueError("cannot sample from an empty replay shard; add episodes first")
+        if rng is not None and not isinstance(rng, np.random.Generator):
+            raise ValueError(f"rng must be a numpy.random.Generator (np.random.default_rng) or "
+                             f"None for the shard's own, got {type(rng).__name__}")
         rng = self._rng if rng is None else rng
         lo, hi = self._lo, len(self._eps)
         lens, a_all, c_all = self._lens[lo:hi], self._a[lo:hi], self._c[lo:hi]

@@ -128,12 +128,20 @@ def parse_strategy(spec: StrategySpec) -> frozenset[str]:
                          f"variation; {_valid_text()}")
     result = frozenset(_LOOKUP[tok.lower()] for tok in tokens)
     if "PaFc" not in result:
-        what = "is empty and replays nothing" if not result else "does not replay PaFc"
-        spec_text = "+".join(v for v in VARIATIONS if v in result) or "''"
-        warnings.warn(f"custom strategy {spec_text} {what}: every strategy of the paper "
-                      "includes PaFc (the assigned task, completed later)", UserWarning,
-                      stacklevel=2)
+        _warn_without_pafc(result, stacklevel=3)
     return result
+
+
+_WARNED: set[frozenset[str]] = set()  # sets without PaFc already warned about
+
+
+def _warn_without_pafc(strategy: frozenset[str], stacklevel: int) -> None:
+    _WARNED.add(strategy)
+    what = "is empty and replays nothing" if not strategy else "does not replay PaFc"
+    spec_text = "+".join(v for v in VARIATIONS if v in strategy) or "''"
+    warnings.warn(f"custom strategy {spec_text} {what}: every strategy of the paper "
+                  "includes PaFc (the assigned task, completed later)", UserWarning,
+                  stacklevel=stacklevel)
 
 
 def strategy_name(strategy: frozenset[str]) -> str:
@@ -157,11 +165,15 @@ def allowed_table(strategy: StrategySpec) -> np.ndarray:
     """(7,) bool: ``table[code]`` says whether a :func:`variation_codes` code is replayed.
 
     The last entry (``PAST_COMPLETED``) is always False.
+    A frozenset is taken as already parsed; one without ``PaFc`` that
+    :func:`parse_strategy` has not warned about is warned about here, once per process.
     """
     if not isinstance(strategy, frozenset):
         strategy = parse_strategy(strategy)
     elif not strategy <= frozenset(VARIATIONS):
         strategy = parse_strategy(strategy)  # raises, naming the unknown ones
+    elif "PaFc" not in strategy and strategy not in _WARNED:
+        _warn_without_pafc(strategy, stacklevel=3)
     return _allowed(strategy)
 
 
@@ -177,11 +189,20 @@ def event_indices(assigned: np.ndarray, completed: np.ndarray) -> tuple[np.ndarr
         When a task is (wrongly) completed more than once, the first completion counts.
     """
     assigned = np.asarray(assigned)
-    completed = np.asarray(completed, bool)
+    completed = np.asarray(completed)
+    if completed.ndim != 2 or not (completed.dtype == np.bool_
+                                   or np.isin(completed, (0, 1)).all()):
+        raise ValueError(f"completed must be an (N, K) bool array, got shape {completed.shape} "
+                         f"and dtype {completed.dtype}")
+    completed = completed.astype(bool, copy=False)
     n, k = completed.shape
     if assigned.shape != (n,):
         raise ValueError(f"assigned must have shape ({n},) to match completed {completed.shape}, "
                          f"got {assigned.shape}")
+    if n and (not np.issubdtype(assigned.dtype, np.integer) or assigned.min() < 0
+              or assigned.max() >= k):
+        raise ValueError(f"assigned must hold task indices in [0, {k}), got dtype "
+                         f"{assigned.dtype} and values {assigned.min()} to {assigned.max()}")
     a = np.full(k, NEVER_INDEX, np.int64)
     # The first index per task: np.unique's return_index is the first occurrence by definition
     # (a reversed scatter relied on the last write winning, which NumPy does not guarantee
@@ -231,9 +252,8 @@ def timings(assigned: np.ndarray, completed: np.ndarray, t: int) -> tuple[np.nda
         ``(assignment, completion)``: two (K,) object arrays of :class:`Timing` members (an
         ``IntEnum``, so ``arr == Timing.PAST`` and ``arr.astype(int)`` work as expected).
     """
-    completed = np.asarray(completed, bool)
-    t = _check_t(t, completed.shape[0])
-    a, c = event_indices(assigned, completed)
+    a, c = event_indices(assigned, completed)  # checks both
+    t = _check_t(t, len(assigned))
     members = np.array(list(Timing), dtype=object)
     return members[_timing_codes(a, t)], members[_timing_codes(c, t)]
 
@@ -250,7 +270,6 @@ def candidates(strategy: StrategySpec, assigned: np.ndarray, completed: np.ndarr
         (C,) int64, possibly empty.
     """
     table = allowed_table(strategy)
-    completed = np.asarray(completed, bool)
-    t = _check_t(t, completed.shape[0])
-    a, c = event_indices(assigned, completed)
+    a, c = event_indices(assigned, completed)  # checks both
+    t = _check_t(t, len(assigned))
     return np.flatnonzero(table[variation_codes(a, c, t)]).astype(np.int64)

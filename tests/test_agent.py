@@ -543,6 +543,47 @@ def test_agent_rejects_bad_arguments():
         _agent().train_step({k: v for k, v in _batch().items() if k != "mask"})
 
 
+def _changed(**arrays):
+    batch = _batch()
+    for key, fn in arrays.items():
+        batch[key] = fn(batch[key])
+    return batch
+
+
+@pytest.mark.parametrize("batch, match", [
+    # a (B, L, 1) reward broadcast silently into a wrong reward loss when B == L
+    (lambda: _changed(reward=lambda r: r[..., None]), r"'reward' has shape \(8, 16, 1\); must "
+                                                      r"be \(B, L\) = \(8, 16\)"),
+    (lambda: _changed(task=lambda t: t[..., 0]), r"'task' has shape \(8, 16\); must be "
+                                                 r"\(B, L, K\) = \(8, 16, 3\)"),
+    (lambda: _changed(task=lambda t: np.concatenate([t, 0 * t[..., :1]], -1)),
+     r"\(B, L, K\) = \(8, 16, 3\)"),
+    (lambda: _changed(image=lambda x: x[..., :2]), r"\(B, L, H, W, 3\) = \(8, 16, 32, 32, 3\)"),
+    (lambda: _changed(task=lambda t: 0 * t), "one-hot label at every step"),
+    (lambda: _changed(action=lambda a: a + 0.5), "'action' must hold int64 values, got"),
+    (lambda: _changed(action=lambda a: a + A), r"'action' must lie in \[0, 5\)"),
+    (lambda: _changed(is_first=lambda f: f * 0.5), "'is_first' must hold bool values"),
+    (lambda: _changed(mask=lambda m: m.astype(str)), "'mask' must be float32"),
+    (lambda: _changed(reward=lambda r: r + np.inf), "'reward' holds non-finite values"),
+])
+def test_train_step_refuses_a_batch_off_the_contract(batch, match):
+    agent = _agent()
+    before = _params(agent)
+    with pytest.raises(ValueError, match=match):
+        agent.train_step(batch())
+    with pytest.raises(ValueError, match=match):
+        agent.loss_metrics(batch())
+    assert agent.updates == 0
+    assert all(torch.equal(before[k], v) for k, v in _params(agent).items())
+
+
+def test_train_step_takes_batches_in_other_lossless_dtypes():
+    batch = _changed(action=lambda a: a.astype(np.int16), is_first=lambda f: f.astype(np.uint8),
+                     reward=lambda r: r.astype(np.float64))
+    a, b = _agent(), _agent()
+    assert a.train_step(batch) == b.train_step(_batch())
+
+
 def test_no_ray_in_the_model_package():
     import sys
 

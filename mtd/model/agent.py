@@ -151,12 +151,16 @@ class Agent:
             opt.step()
         return norm.detach()
 
+    def _tensors(self, batch: Mapping[str, np.ndarray]) -> dict:
+        return batch_to_tensors(batch, self.device, self.num_tasks, self.num_actions,
+                                self.image_shape)
+
     def train_step(self, batch: Mapping[str, np.ndarray]) -> dict[str, float]:
         """One full update on a batch of the contract (:mod:`mtd.model.batch`); returns the
         metrics as floats (per-term losses, KL, entropies, gradient norms, task accuracy,
         imagined return, ...)."""
         cfg = self.cfg
-        data = batch_to_tensors(batch, self.device)
+        data = self._tensors(batch)
         B, L = data["action"].shape
         m = cfg.model
         noise = uniform((L, B, m.stoch), self.generator, self.device)
@@ -197,7 +201,7 @@ class Agent:
         """The world-model loss terms on ``batch`` without an update, with posterior samples
         from a fresh generator seeded ``seed`` (None: the posterior's modes); the agent's own
         random stream is untouched."""
-        data = batch_to_tensors(batch, self.device)
+        data = self._tensors(batch)
         B, L = data["action"].shape
         m = self.cfg.model
         noise = None

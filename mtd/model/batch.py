@@ -41,8 +41,10 @@ def random_batch(batch: int, length: int, num_tasks: int, num_actions: int,
     Each window has a random label, a background colour and a bright square that moves one
     pixel per step (so images are predictable from the past); rewards are sparse, some
     windows contain an episode start (``is_first``) and a task-terminal step after which
-    ``mask`` is 0, and with ``padding`` some windows end in padding (``valid`` 0, and
-    ``mask`` 0 there too).
+    ``mask`` is 0, and with ``padding`` some windows end in padding (``valid``, ``mask``,
+    ``cont`` and ``action`` 0 there, as the replay pads). Window 1 has an episode start in
+    its middle, which the replay never makes (its windows lie in one episode) but which the
+    model handles as DreamerV2's does: the latent state resets there.
     """
     rng = np.random.default_rng(seed)
     H, W, C = image_shape
@@ -77,11 +79,13 @@ def random_batch(batch: int, length: int, num_tasks: int, num_actions: int,
         cont[2, end] = 0.0
         reward[2, end] = 1.0
         mask[2, end + 1:] = 0.0
-    if padding and B > 3 and L > 3:  # window 3 ends in padding
+    if padding and B > 3 and L > 3:  # window 3 ends in padding, as the replay pads
         pad = L - L // 4
         valid[3, pad:] = 0.0
         mask[3, pad:] = 0.0
         reward[3, pad:] = 0.0
+        cont[3, pad:] = 0.0
+        action[3, pad:] = 0
         image[3, pad:] = 0
     return {
         "image": image, "action": action, "task": task, "reward": reward, "cont": cont,
@@ -91,22 +95,68 @@ def random_batch(batch: int, length: int, num_tasks: int, num_actions: int,
     }
 
 
-def batch_to_tensors(batch: Mapping[str, np.ndarray], device: torch.device) -> dict:
-    """The contract's arrays as tensors on ``device`` (checked for presence, dtype and shape)."""
+def _checked(key: str, arr: np.ndarray, dtype) -> np.ndarray:
+    """``arr`` in the contract's dtype; a cast that would change a value is refused."""
+    if arr.dtype == dtype:
+        return arr
+    if dtype == np.float32:
+        if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)
+                or arr.dtype == np.bool_):
+            raise ValueError(f"batch {key!r} must be float32, got {arr.dtype}")
+        return arr.astype(dtype)
+    if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)
+            or arr.dtype == np.bool_):
+        raise ValueError(f"batch {key!r} must be {np.dtype(dtype).name}, got {arr.dtype}")
+    out = arr.astype(dtype)
+    if not np.array_equal(out, arr):
+        bad = arr.reshape(-1)[np.flatnonzero(out.reshape(-1) != arr.reshape(-1))[0]]
+        raise ValueError(f"batch {key!r} must hold {np.dtype(dtype).name} values, got {bad!r} "
+                         f"({arr.dtype})")
+    return out
+
+
+def batch_to_tensors(batch: Mapping[str, np.ndarray], device: torch.device,
+                     num_tasks: int | None = None, num_actions: int | None = None,
+                     image_shape: tuple[int, ...] | None = None) -> dict:
+    """The contract's arrays as tensors on ``device``.
+
+    Checked: every key present; each array's full shape (B, L from ``action``; K and the image
+    shape against ``num_tasks`` and ``image_shape`` when given); dtypes, cast only where no
+    value changes (an ``action`` of 2.7 or an ``is_first`` of 0.5 is refused); actions in
+    ``[0, num_actions)``; ``task`` a one-hot at every step; the float keys finite. The image
+    values are not scanned (any uint8 is an image)."""
     missing = [k for k in BATCH_KEYS if k not in batch]
     if missing:
         raise KeyError(f"batch lacks key(s) {missing}; needs {list(BATCH_KEYS)}")
-    out = {}
-    shape = np.shape(batch["action"])
+    shape = tuple(np.shape(batch["action"]))
     if len(shape) != 2:
         raise ValueError(f"batch 'action' must have shape (B, L), got {shape}")
+    image = np.shape(batch["image"])
+    task = np.shape(batch["task"])
+    want = {key: shape for key in BATCH_KEYS}
+    want["image"] = shape + (tuple(image_shape) if image_shape is not None
+                             else tuple(image[2:]) if len(image) == 5 else (-1, -1, 3))
+    want["task"] = shape + ((int(num_tasks),) if num_tasks is not None
+                            else task[2:] if len(task) == 3 else (-1,))
+    out = {}
     for key, dtype in BATCH_KEYS.items():
         arr = np.asarray(batch[key])
-        if arr.shape[:2] != shape:
-            raise ValueError(f"batch {key!r} has shape {arr.shape}; leading dims must be {shape}")
-        if arr.dtype != dtype:
-            arr = arr.astype(dtype)
-        elif not arr.flags.writeable:
+        if arr.shape != want[key]:
+            names = {"image": "(B, L, H, W, 3)", "task": "(B, L, K)"}.get(key, "(B, L)")
+            raise ValueError(f"batch {key!r} has shape {arr.shape}; must be {names} = "
+                             f"{want[key]}".replace("-1", "?"))
+        arr = _checked(key, arr, dtype)
+        if dtype == np.float32 and not np.isfinite(arr).all():
+            raise ValueError(f"batch {key!r} holds non-finite values")
+        if not arr.flags.writeable:
             arr = arr.copy()
-        out[key] = torch.from_numpy(arr).to(device, non_blocking=True)
-    return out
+        out[key] = arr
+    action = out["action"]
+    if action.size and (action.min() < 0 or (num_actions is not None
+                                              and action.max() >= num_actions)):
+        raise ValueError(f"batch 'action' must lie in [0, {num_actions or 'A'}), got values "
+                         f"{action.min()} to {action.max()}")
+    t = out["task"]
+    if t.size and not (np.isin(t, (0.0, 1.0)).all() and (t.sum(-1) == 1.0).all()):
+        raise ValueError("batch 'task' must be a one-hot label at every step")
+    return {key: torch.from_numpy(arr).to(device, non_blocking=True) for key, arr in out.items()}

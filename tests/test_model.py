@@ -445,16 +445,19 @@ def test_keep_freed_memory_reuses_freed_blocks_without_page_faults():
     """After keep_freed_memory a freed 64 MiB block is reused from the heap: once the heap
     has settled, allocating and touching it again costs no page faults. The first round maps
     the block; a small allocation that lands above a freed block can make the heap grow by
-    one more block, and it did up to twice more (2026-12-13, 25 runs: 1, 2 or 3 of the
-    rounds mapped, always among the first four; the test allowed 2 before, a flaky bound),
-    after which the blocks alternate and nothing faults.
+    one more block, and it did up to four more, after which the blocks alternate and nothing
+    faults. How many depends on the heap's layout, which any change to what the interpreter
+    imports moves: 2026-12-13, 25 runs: 1, 2 or 3 rounds mapped, always among the first four;
+    2026-12-14, after an unrelated change to the env modules: 5 in every run from the test,
+    1 or 2 run by hand. So the bound is the one that separates the two settings: fewer than
+    the old setting's 8, then quiet.
     The setting before the 2026-12-13 fix (a trim threshold of 1 << 34, which ctypes masks
     to 0: trim at every free) faults in each of the first 8 rounds (until a small allocation
     above the freed block stops the trimming: 9 rounds here)."""
     rounds = _fault_rounds("from mtd.model.precision import keep_freed_memory\n"
                            "assert keep_freed_memory()\n", 16)
     mapped = [r > 10_000 for r in rounds]  # the block faulted in afresh (16k 4-KiB pages)
-    assert mapped[0] and sum(mapped) <= 4 and sum(rounds[8:]) < 1000, rounds
+    assert mapped[0] and sum(mapped) < 8 and sum(rounds[8:]) < 1000, rounds
     old = _fault_rounds("libc = ctypes.CDLL('libc.so.6')\n"
                         "libc.mallopt(-3, 1 << 30)\n"
                         "libc.mallopt(-1, 1 << 34)\n", 8)

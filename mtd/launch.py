@@ -6,8 +6,12 @@
     python -m mtd.launch --resume runs/ac-1-20261212-101500  # continue a stopped run
 
 Every argument is checked before anything starts: a bad strategy, config key or value, a
-non-positive budget, an address with no cluster behind it, or a ``--resume`` directory that is
-not a run gives a one-line error and exit status 2, and no run directory is created.
+non-positive budget, a negative seed, an address with no cluster behind it, or a ``--resume``
+directory that is not a run (or whose ``run.json`` / ``state.json`` is damaged, whose
+checkpoint is corrupt or does not fit the config, or that was started with another
+``--config`` / ``--seed`` than given) gives a one-line error and exit status 2, and no run
+directory is created. A run that fails once started (an actor's error) prints one line and
+exits with status 1, after the learner's checkpoint and ``summary.json`` where it can.
 """
 
 from __future__ import annotations
@@ -23,6 +27,9 @@ from mtd import runlog
 from mtd.config import ConfigError, config_from_dict, load_config, apply_overrides
 
 EXIT_USAGE = 2
+EXIT_FAILED = 1
+DEFAULT_CONFIG = "laptop"
+MAX_SEED = 2**32  # seeds are 0 <= seed < 2**32
 
 
 class UsageError(Exception):
@@ -42,13 +49,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--strategy", help="relabel strategy: nr, fc, cpa, aa, ac, all, or a custom "
                    "'+'-joined set of NaNc FaNc NaFc FaFc PaNc PaFc (required unless --resume)")
-    p.add_argument("--config", default="laptop",
-                   help="preset name (paper, laptop, test, tiny) or a YAML path (default: laptop)")
+    p.add_argument("--config", default=None,
+                   help="preset name (paper, laptop, test, tiny) or a YAML path (default: "
+                   f"{DEFAULT_CONFIG}; a resumed run keeps its own)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key, e.g. --set replay.batch=8 (repeatable)")
     p.add_argument("--steps", type=int, default=None,
                    help="env-step budget (default 200000, the paper's; a resumed run keeps its)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed, 0 <= seed < 2**32 (default 0; a resumed run keeps its own)")
     p.add_argument("--logdir", default=None,
                    help="run directory (default runs/<strategy>-<seed>-<time>: under "
                    "$MTD_RUNS_DIR when set, under ~/mtd-runs in a Ray job)")
@@ -109,15 +118,30 @@ def prepare(args: argparse.Namespace) -> dict:
 
     if args.steps is not None and args.steps <= 0:
         raise UsageError(f"--steps must be a positive number of env steps, got {args.steps}")
+    if args.seed is not None and not 0 <= args.seed < MAX_SEED:
+        raise UsageError(f"--seed must be an integer in [0, 2**32), got {args.seed}")
     if args.resume:
         run_dir = Path(args.resume)
         if not runlog.is_run_dir(run_dir):
             raise UsageError(f"--resume {str(run_dir)!r} is not a run directory (it has no "
                              f"{runlog.RUN_INFO}); give a directory that mtd.launch created")
-        info = runlog.read_run_info(run_dir)
-        if args.strategy and args.strategy != info["strategy"]:
-            raise UsageError(f"--strategy {args.strategy!r} differs from the resumed run's "
-                             f"{info['strategy']!r}; leave it out when resuming")
+        try:
+            info = runlog.read_run_info(run_dir)
+            for name in ("state.json", f"{runlog.CHECKPOINT_DIR}/learner.json"):
+                runlog._read_json(run_dir / name)  # the driver reads them once Ray is up
+        except runlog.RunDirError as exc:
+            raise UsageError(f"--resume {str(run_dir)!r}: {exc}") from None
+        given = {"--strategy": (args.strategy, info["strategy"]),
+                 "--config": (args.config, info["config_name"]),
+                 "--seed": (args.seed, int(info["seed"]))}
+        for flag, (value, stored_value) in given.items():
+            if value is not None and value != stored_value:
+                raise UsageError(f"{flag} {value!r} differs from the resumed run's "
+                                 f"{stored_value!r}; leave it out when resuming (change config "
+                                 "keys with --set)")
+        if args.logdir and Path(args.logdir).resolve() != run_dir.resolve():
+            raise UsageError(f"--logdir {args.logdir!r} differs from --resume {str(run_dir)!r}: "
+                             "a resumed run stays in its directory; leave --logdir out")
         try:
             stored = config_from_dict(info["config"])
             cfg = apply_overrides(stored, args.set)
@@ -135,12 +159,12 @@ def prepare(args: argparse.Namespace) -> dict:
             parse_strategy(args.strategy)
         except ValueError as exc:
             raise UsageError(" ".join(str(exc).split())) from None
+        config_name = str(args.config or DEFAULT_CONFIG)
         try:
-            cfg = load_config(args.config, args.set)
+            cfg = load_config(config_name, args.set)
         except ConfigError as exc:
             raise UsageError(str(exc)) from None
-        strategy, seed, steps = args.strategy, args.seed, args.steps or 200_000
-        config_name = str(args.config)
+        strategy, seed, steps = args.strategy, args.seed or 0, args.steps or 200_000
         if args.logdir:
             run_dir = Path(args.logdir)
         else:
@@ -178,6 +202,22 @@ def _connect(address: str | None, cfg) -> bool:
     return True
 
 
+def _check_checkpoint(plan: dict, spec: dict) -> None:
+    """A resumed run's checkpoint must load into the agent its config builds: checked here,
+    before Ray starts, rather than by a learner that would fail to construct."""
+    from mtd.model.checkpoint import check_file
+    from mtd.runtime.actors import CHECKPOINT
+
+    path = plan["run_dir"] / runlog.CHECKPOINT_DIR / CHECKPOINT
+    if not path.is_file():
+        return  # stopped before its first checkpoint: the learner starts afresh
+    try:
+        check_file(path, plan["cfg"].model, spec["num_tasks"], spec["num_actions"],
+                   spec["image_shape"])
+    except ValueError as exc:
+        raise UsageError(f"--resume: {exc}") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
@@ -185,13 +225,15 @@ def main(argv: list[str] | None = None) -> int:
         from mtd.loop import env_spec
 
         spec = env_spec(plan["cfg"])
+        if plan["resume"]:
+            _check_checkpoint(plan, spec)
         embedded = _connect(plan["address"], plan["cfg"])
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     import ray
 
-    from mtd.runtime.driver import run_training
+    from mtd.runtime.driver import RunError, run_training
 
     try:
         where = "embedded local Ray" if embedded else f"Ray cluster {plan['address']}"
@@ -200,6 +242,9 @@ def main(argv: list[str] | None = None) -> int:
         summary = run_training(plan["cfg"], plan["config_name"], plan["strategy"],
                                plan["steps"], plan["seed"], plan["run_dir"], spec,
                                resume=plan["resume"], progress=not args.no_progress)
+    except RunError as exc:
+        print(f"\nerror: {exc}", file=sys.stderr)
+        return EXIT_FAILED
     finally:
         ray.shutdown()
     _print_summary(summary, spec["task_names"])

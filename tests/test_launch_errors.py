@@ -35,6 +35,8 @@ CASES = [
     (["--strategy", "cpa", "--config", "test", "--steps", "100"], "must exceed the prefill"),
     (["--strategy", "cpa", "--address", "127.0.0.1:PORT"], "no Ray cluster at"),
     (["--strategy", "cpa", "--address", "nonsense"], "is not host:port"),
+    (["--strategy", "cpa", "--seed", "-1"], r"--seed must be an integer in \[0, 2\*\*32\)"),
+    (["--strategy", "cpa", "--seed", str(2**32)], r"--seed must be an integer in \[0, 2\*\*32\)"),
 ]
 
 
@@ -72,9 +74,23 @@ def test_resume_of_a_non_run_dir(clean_env, capsys):
 
 def test_resume_strategy_mismatch_and_existing_logdir(clean_env, capsys):
     run = clean_env / "run"
-    runlog.write_run_info(run, runlog.make_run_info("cpa", 0, None, "test", 3000))
+    runlog.write_run_info(run, runlog.make_run_info("cpa", 3, None, "test", 30000))
     assert launch.main(["--resume", str(run), "--strategy", "ac"]) == 2
     assert "differs from the resumed run's 'cpa'" in capsys.readouterr().err
+    for argv, match in ((["--config", "paper"], "--config 'paper' differs from the resumed "
+                                                "run's 'test'"),
+                        (["--seed", "7"], "--seed 7 differs from the resumed run's 3"),
+                        (["--logdir", str(clean_env / "other")], "--logdir .* differs from "
+                                                                 "--resume")):
+        assert launch.main(["--resume", str(run), *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        import re
+
+        assert len(err.splitlines()) == 1 and re.search(match, err), err
+    args = launch.parse_args(["--resume", str(run), "--config", "test", "--seed", "3",
+                              "--strategy", "cpa", "--logdir", str(run)])
+    assert launch.prepare(args)["seed"] == 3  # the same values are fine
+    assert not (clean_env / "other").exists()
     assert launch.main(["--strategy", "cpa", "--logdir", str(run)]) == 2
     assert "already holds a run" in capsys.readouterr().err
 
@@ -120,3 +136,54 @@ def test_exit_status_from_the_command_line(clean_env):
                          env=env, timeout=120)
     assert out.returncode == 2 and out.stderr.startswith("error: ")
     assert not (clean_env / "r").exists()
+
+
+def _test_run(clean_env):
+    from mtd.config import load_config
+
+    run = clean_env / "run"
+    runlog.write_run_info(run, runlog.make_run_info("cpa", 0, load_config("test"), "test",
+                                                    3000))
+    return run
+
+
+@pytest.mark.parametrize("damage,match", [
+    ("run.json", "run.json: not valid JSON"),
+    ("state.json", "state.json: not valid JSON"),
+    ("checkpoints/learner.json", "learner.json: not valid JSON"),
+])
+def test_resume_of_a_damaged_run_dir_is_one_line(clean_env, capsys, damage, match):
+    run = _test_run(clean_env)
+    (run / damage).parent.mkdir(exist_ok=True)
+    (run / damage).write_text('{"env_steps": 12')  # torn by hand (our writes are atomic)
+    assert launch.main(["--resume", str(run)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err, err
+
+
+def test_resume_checks_the_checkpoint_before_anything_starts(clean_env, capsys):
+    """A corrupt checkpoint, or a --set that changes the networks, is refused with one line
+    before Ray starts (the learner would fail to construct, after every actor started)."""
+    import ray
+
+    from mtd.config import load_config
+    from mtd.loop import env_spec
+    from mtd.model import Agent
+
+    run = _test_run(clean_env)
+    cfg = load_config("test")
+    spec = env_spec(cfg)
+    agent = Agent(cfg, spec["num_tasks"], spec["num_actions"], spec["image_shape"])
+    agent.save(run / "checkpoints" / "latest.ckpt")
+    args = launch.parse_args(["--resume", str(run)])
+    launch._check_checkpoint(launch.prepare(args), spec)  # intact and fitting: fine
+    assert launch.main(["--resume", str(run), "--set", "model.deter=32"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "does not match this agent: model.deter" in err, err
+    data = bytearray((run / "checkpoints" / "latest.ckpt").read_bytes())
+    data[100] ^= 0xFF
+    (run / "checkpoints" / "latest.ckpt").write_bytes(bytes(data))
+    assert launch.main(["--resume", str(run)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "is corrupt or truncated" in err, err
+    assert not ray.is_initialized()

@@ -30,7 +30,7 @@ from mtd.atomic import atomic_write_bytes
 if TYPE_CHECKING:  # pragma: no cover
     from mtd.model.agent import Agent
 
-__all__ = ["save", "load"]
+__all__ = ["save", "load", "check_file"]
 
 FORMAT, VERSION = "mtd-agent", 1
 
@@ -44,11 +44,15 @@ def _modules(agent: "Agent") -> dict[str, torch.nn.Module]:
             "slow_critic": agent.slow_critic}
 
 
-def _meta(agent: "Agent") -> dict[str, Any]:
+def _meta_of(model_cfg, num_tasks: int, num_actions: int, image_shape) -> dict[str, Any]:
     model = {k: list(v) if isinstance(v, tuple) else v
-             for k, v in dataclasses.asdict(agent.cfg.model).items()}
-    return {"num_tasks": agent.num_tasks, "num_actions": agent.num_actions,
-            "image_shape": list(agent.image_shape), "model": model}
+             for k, v in dataclasses.asdict(model_cfg).items()}
+    return {"num_tasks": int(num_tasks), "num_actions": int(num_actions),
+            "image_shape": [int(s) for s in image_shape], "model": model}
+
+
+def _meta(agent: "Agent") -> dict[str, Any]:
+    return _meta_of(agent.cfg.model, agent.num_tasks, agent.num_actions, agent.image_shape)
 
 
 def _encode_optim(opt: torch.optim.Optimizer) -> dict[str, dict[str, np.ndarray]]:
@@ -87,13 +91,13 @@ def save(agent: "Agent", path) -> None:
     atomic_write_bytes(path, records.encode(data))
 
 
-def _check(agent: "Agent", path: Path, data: Any) -> None:
+def _check_meta(path: Path, data: Any, want: dict[str, Any]) -> None:
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise ValueError(f"checkpoint {str(path)!r} is not an MT-Dreamer agent checkpoint")
     if data.get("version") != VERSION:
         raise ValueError(f"checkpoint {str(path)!r} has format version {data.get('version')}; "
                          f"this code reads version {VERSION}")
-    have, want = data["meta"], _meta(agent)
+    have = data["meta"]
     diffs = [f"{k}: checkpoint {have.get(k)!r} vs agent {want[k]!r}"
              for k in ("num_tasks", "num_actions", "image_shape") if have.get(k) != want[k]]
     diffs += [f"model.{k}: checkpoint {have['model'].get(k)!r} vs agent {v!r}"
@@ -101,6 +105,10 @@ def _check(agent: "Agent", path: Path, data: Any) -> None:
     if diffs:
         raise ValueError(f"checkpoint {str(path)!r} does not match this agent: "
                          + "; ".join(diffs))
+
+
+def _check(agent: "Agent", path: Path, data: Any) -> None:
+    _check_meta(path, data, _meta(agent))
     params = data["params"]
     for p, mod in _modules(agent).items():
         for k, v in mod.state_dict().items():
@@ -116,14 +124,32 @@ def _tensor(a: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.array(a))  # writable copy of the decoded (read-only) view
 
 
-def load(agent: "Agent", path) -> None:
-    path = Path(path)
+def _read(path: Path) -> Any:
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
     try:
-        data = records.decode(path.read_bytes())
+        return records.decode(path.read_bytes())
     except records.RecordError as exc:
         raise ValueError(f"checkpoint {str(path)!r} is corrupt or truncated: {exc}") from None
+
+
+def check_file(path, model_cfg, num_tasks: int, num_actions: int, image_shape) -> int:
+    """Checks, without building networks, that ``path`` is an intact checkpoint (checksum,
+    format) of an agent with this model config, K, action count and image shape; returns its
+    update count. Raises ``ValueError`` (``FileNotFoundError`` when there is no file) naming
+    what is wrong, as :func:`load` would, e.g. before a resumed run starts its actors."""
+    path = Path(path)
+    data = _read(path)
+    try:
+        _check_meta(path, data, _meta_of(model_cfg, num_tasks, num_actions, image_shape))
+        return int(data["meta"]["updates"])
+    except (KeyError, TypeError, AttributeError) as exc:
+        raise ValueError(f"checkpoint {str(path)!r} is malformed: missing {exc}") from None
+
+
+def load(agent: "Agent", path) -> None:
+    path = Path(path)
+    data = _read(path)
     try:
         _check(agent, path, data)
     except (KeyError, TypeError, AttributeError) as exc:

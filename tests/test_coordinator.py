@@ -18,7 +18,7 @@ def test_latest_waits_for_newer_weights_and_answers_each_poller_once():
         assert not any(p.done() for p in pollers)  # a long poll: no answer yet
         await c.publish(10, ["w10"])
         answers = await asyncio.wait_for(asyncio.gather(*pollers), timeout=5)
-        assert answers == [(10, ["w10"])] * 3
+        assert answers == [[10, ["w10"]]] * 3
         # an actor that already holds version 10 waits for the next one
         waiting = asyncio.create_task(c.latest(10))
         await asyncio.sleep(0.05)
@@ -27,8 +27,8 @@ def test_latest_waits_for_newer_weights_and_answers_each_poller_once():
         await asyncio.sleep(0.05)
         assert not waiting.done()
         await c.publish(20, ["w20"])
-        assert await asyncio.wait_for(waiting, timeout=5) == (20, ["w20"])
-        assert await c.latest(0, timeout=0) == (20, ["w20"])
+        assert await asyncio.wait_for(waiting, timeout=5) == [20, ["w20"]]
+        assert await c.latest(0, timeout=0) == [20, ["w20"]]
         assert c.status()["weights_long_polls"] == 4  # the calls without a timeout
         return True
 
@@ -57,8 +57,26 @@ def test_a_restored_learner_replaces_the_dead_learners_weights():
         assert await c.latest(0, timeout=0) is None  # the dead learner's weights are gone
         waiting = asyncio.create_task(c.latest(0))
         await c.publish(40, ["restored"])  # accepted although below the last version, 60
-        assert await asyncio.wait_for(waiting, timeout=5) == (40, ["restored"])
+        assert await asyncio.wait_for(waiting, timeout=5) == [40, ["restored"]]
         assert c.status()["updates"] == 40
         return True
 
     assert asyncio.run(scenario())
+
+
+def test_env_actors_are_told_to_wait_for_weights_once_updates_exist():
+    """expects_weights: False in a fresh run's prefill, True for a run resumed at (or grown
+    past) a learned update count, False again when the learner restores from no checkpoint
+    (updates 0) or the run stops."""
+    async def scenario():
+        fresh = coordinator()
+        resumed = Coordinator(5, 10, 1000, 0.05, inserts=500, updates=98)
+        seen = [fresh.expects_weights(), resumed.expects_weights()]
+        await resumed.restore(0)  # no checkpoint after all: nothing learned to wait for
+        seen.append(resumed.expects_weights())
+        await resumed.restore(98)
+        await resumed.stop()
+        seen.append(resumed.expects_weights())
+        return seen
+
+    assert asyncio.run(scenario()) == [False, True, False, False]

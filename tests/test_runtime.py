@@ -107,8 +107,23 @@ def test_no_pickle_on_the_data_path(tmp_path):
         finished += env_actor.collector.step(None)
     env_actor._send(finished)
 
-    def plain(value):  # what Ray's msgpack serializer takes without its pickle fallback
-        return msgpack.packb(value, use_bin_type=True) is not None
+    from ray._private.serialization import MessagePackSerializer
+
+    def plain(value):
+        """Ray's own msgpack serializer packs ``value`` without handing any part of it to its
+        pickle fallback (plain msgpack would accept tuples, which Ray pickles)."""
+        fallen = []
+
+        def fallback(obj):
+            fallen.append(type(obj).__name__)
+            return b""
+
+        MessagePackSerializer.dumps(value, python_serializer=fallback)
+        assert not fallen, f"{fallen} would go through pickle"
+        return True
+
+    with pytest.raises(AssertionError, match="tuple"):
+        plain((b"x", {"steps": 1}))  # the check can fail
 
     assert len(sent) == len(finished) and all(isinstance(d, bytes) and plain(d) for d in sent)
     keys = set()
@@ -135,7 +150,36 @@ def test_no_pickle_on_the_data_path(tmp_path):
     assert policy.version == agent.updates
     with pytest.raises(TypeError, match="bytes of mtd.records.encode"):
         shard.add(finished[0].record)  # a dict would go through Ray's pickle
+    import asyncio
+
+    from mtd.runtime.coordinator import Coordinator
+
+    async def answer():
+        c = Coordinator(10, 0, 100, 0.05)
+        await c.publish(1, ["ref"])  # an ObjectRef in real use: Ray passes refs itself
+        return await c.latest(0, timeout=0)
+
+    assert plain(asyncio.run(answer()))
     assert not ray.is_initialized()
+
+
+def test_a_resumed_run_plays_new_worlds():
+    """An env actor of a resumed run (segment 1) seeds its envs apart from the first start's,
+    which the first episodes would otherwise repeat."""
+    import numpy as np
+
+    from mtd.runtime.actors import EnvActor
+
+    cfg = load_config("test")
+    spec = env_spec(cfg)
+
+    def first_images(segment):
+        actor = EnvActor(0, config_to_dict(cfg), spec, None, [None], seed=0, segment=segment)
+        return [env.reset()[0]["image"] for env in actor.collector.envs]
+
+    a, b, again = first_images(0), first_images(1), first_images(0)
+    assert all(np.array_equal(x, y) for x, y in zip(a, again))  # still deterministic
+    assert not any(np.array_equal(x, y) for x, y in zip(a, b))
 
 
 @pytest.fixture(scope="module")
@@ -236,6 +280,35 @@ def test_faults_env_actor_shard_and_learner(cluster, tmp_path):
     assert summary["env_steps"] >= steps
 
 
+def test_an_env_actor_error_stops_the_run_and_says_why(cluster, tmp_path):
+    """A shard that cannot write (its directory replaced by a file, as a full or read-only
+    disk would) fails the env actors' adds: Ray retries only dead actors, so the driver stops
+    the run, with the learner's checkpoint and summary.json, and raises a RunError naming the
+    actor and the error, instead of waiting for steps that no actor takes."""
+    import shutil
+
+    from mtd.runtime.driver import RunError
+
+    cfg = tiny_cfg()
+    run_dir = tmp_path / "run"
+    thread, out = _run_in_thread(cfg, 100_000, run_dir)
+    _wait(run_dir, lambda s: s["updates"] >= 10)
+    for i in range(cfg.run.num_shards):
+        shard_dir = run_dir / "replay" / f"shard_{i}"
+        shutil.rmtree(shard_dir)
+        shard_dir.write_text("not a directory")
+    thread.join(timeout=600)
+    assert not thread.is_alive()
+    error = out.get("error")
+    assert isinstance(error, RunError), error
+    assert "env actor" in str(error) and "FileExistsError" in str(error), error
+    assert "--resume" in str(error)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert not summary["finished"] and "FileExistsError" in summary["error"]
+    assert summary["env_steps"] < 100_000
+    assert (run_dir / "checkpoints" / "latest.ckpt").is_file()
+
+
 def test_resume_after_sigterm(tmp_path):
     """SIGTERM stops a run with a final checkpoint; --resume continues it to the budget with
     its counters, replay and weights."""
@@ -266,13 +339,30 @@ def test_resume_after_sigterm(tmp_path):
     assert ckpt_updates == first["updates"]
     episodes_on_disk = len(list((run_dir / "replay").rglob("*.mtde")))
     assert episodes_on_disk > 0
+    cfg = load_config("test")
+    bigger = 2 * cfg.replay.capacity
+    stale = run_dir / "checkpoints" / ".latest.ckpt.k1ll3d.tmp"  # a save killed mid-write
+    stale.write_bytes(b"x" * 1000)
     out = subprocess.run([sys.executable, "-m", "mtd.launch", "--resume", str(run_dir),
-                          "--no-progress"], env=env, cwd=REPO, capture_output=True, text=True,
-                         timeout=600)
+                          "--set", f"replay.capacity={bigger}", "--no-progress"], env=env,
+                         cwd=REPO, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stdout + out.stderr
     assert f"at {first['env_steps']} env steps, {ckpt_updates} updates" in out.stdout
     final = json.loads((run_dir / "summary.json").read_text())
-    cfg = load_config("test")
+    # run.json follows the run: the next --resume starts from the grown capacity (it fell
+    # back to the first start's, and the shards deleted the episodes beyond it)
+    info = runlog.read_run_info(run_dir)
+    assert info["config"]["replay"]["capacity"] == bigger
+    assert [r["env_steps"] for r in info["resumes"]] == [first["env_steps"]]
+    from mtd import launch
+
+    plan = launch.prepare(launch.parse_args(["--resume", str(run_dir)]))
+    assert plan["cfg"].replay.capacity == bigger
+    # the resumed segment acted with the checkpoint's weights from its first step
+    resumed = [line for line in runlog.read_stats(run_dir / "stats.jsonl")
+               if line["env_step"] > first["env_steps"]]
+    assert resumed and all(line["policy_version"] > 0 for line in resumed)
+    assert not stale.exists()  # the learner cleaned it up
     assert final["finished"] and final["env_steps"] >= 3000
     assert final["updates"] == expected_updates(cfg, final["env_steps"])
     assert final["learner_restored"] is True

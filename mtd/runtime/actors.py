@@ -51,13 +51,18 @@ class EnvActor:
 
     Random actions until the learner publishes its first weights (prefill); afterwards the
     newest published weights, picked up between steps without blocking (the actor keeps one
-    ``latest`` long poll in flight and looks at it with a zero timeout). Finished episodes go to
+    ``latest`` long poll in flight and looks at it with a zero timeout). Where the run already
+    has learned weights (a resumed run, or this actor restarted after the first update) it
+    waits for them before its first step instead of acting at random. Finished episodes go to
     the shards round-robin (at most ``max_pending`` sends in flight: a slow shard slows the
     actor down instead of growing a queue), their stats lines to the coordinator.
+
+    ``segment`` counts the run's starts (0, then one more per ``--resume``), so a resumed run
+    plays new worlds rather than its first episodes' again.
     """
 
     def __init__(self, index: int, cfg: dict, spec: dict, coordinator, shards: list,
-                 seed: int, max_pending: int = 4):
+                 seed: int, max_pending: int = 4, segment: int = 0):
         import torch
 
         torch.set_num_threads(1)
@@ -68,7 +73,8 @@ class EnvActor:
         self.shards = shards
         self.max_pending = max_pending
         restart = _restarted()
-        base = (seed * 1000 + index) * 1000 + 997 * restart * (1 + int(time.time()) % 1000)
+        base = ((seed * 1000 + index) * 1000 + 997 * restart * (1 + int(time.time()) % 1000)
+                + 1_000_003 * int(segment))
         envs = [make_env(self.cfg.env, seed=base + i) for i in range(self.cfg.run.envs_per_actor)]
         self.collector = Collector(envs, seed=base)
         self.policy = None
@@ -94,6 +100,10 @@ class EnvActor:
         if not ready:
             return
         answer, self._latest = ray.get(self._latest), None
+        self._take(answer)
+
+    def _take(self, answer) -> None:
+        """Acts with the weights of a ``latest`` answer (None: nothing new)."""
         if answer is None:
             return
         version, (ref,) = answer
@@ -126,9 +136,17 @@ class EnvActor:
         while len(self._pending) > self.max_pending:
             ray.get(self._pending.popleft())
 
+    def _wait_for_learned_weights(self) -> None:
+        """While the run has learned weights (the coordinator counts updates) that this actor
+        lacks: wait for them, re-checking every second (a restarting learner publishes its
+        checkpoint's weights at once; one restored from no checkpoint resets the count to 0)."""
+        while self.policy is None and ray.get(self.coordinator.expects_weights.remote()):
+            self._take(ray.get(self.coordinator.latest.remote(self.version, timeout=1.0)))
+
     def run(self) -> dict:
         """Steps until the coordinator grants no more steps; returns :meth:`info`."""
         unit = len(self.collector.envs)
+        self._wait_for_learned_weights()
         while True:
             granted = ray.get(self.coordinator.acquire_steps.remote(16 * unit, unit))
             if granted <= 0:
@@ -226,14 +244,15 @@ class ShardActor:
     def size(self) -> dict:
         return {"steps": int(self.shard.num_steps), "episodes": int(self.shard.num_episodes)}
 
-    def sample(self, batch: int, length: int):
-        """``(encoded batch, size)``: the batch dict as ``mtd.records.encode`` bytes, and
-        :meth:`size`; ``(None, size)`` while the shard holds no episode."""
+    def sample(self, batch: int, length: int) -> list:
+        """``[encoded batch, size]``: the batch dict as ``mtd.records.encode`` bytes, and
+        :meth:`size`; ``[None, size]`` while the shard holds no episode. A list, not a tuple:
+        Ray's msgpack serializer hands tuples to pickle."""
         if self.shard.num_episodes == 0 or batch <= 0:
-            return None, self.size()
+            return [None, self.size()]
         out = self.shard.sample(batch, length, self.strategy,
                                 prioritize_ends=self.prioritize_ends)
-        return encode(out), self.size()
+        return [encode(out), self.size()]
 
     def stats(self) -> dict:
         return self.shard.stats()
@@ -274,6 +293,8 @@ class Learner:
         self.run_dir = Path(run_dir)
         self.ckpt_dir = self.run_dir / runlog.CHECKPOINT_DIR
         make_dirs(self.ckpt_dir)
+        for stale in self.ckpt_dir.glob(".*.tmp"):  # a save killed before its rename
+            stale.unlink(missing_ok=True)
         self.coordinator, self.shards = coordinator, shards
         self.rng = np.random.default_rng(seed + 31 * _restarted())
         self.agent = Agent(self.cfg, spec["num_tasks"], spec["num_actions"],
@@ -340,9 +361,11 @@ class Learner:
 
     def run(self) -> dict:
         run = self.cfg.run
-        self._wait_for_data()
         if self.agent.updates > 0:
-            self.publish()  # a restarted learner hands its weights out at once
+            # a restored learner hands its weights out at once: the env actors wait for them
+            # (and an empty replay fills with episodes of the learned policy, not at random)
+            self.publish()
+        self._wait_for_data()
         pending = None
         lags = collections.deque(maxlen=100)
         while True:

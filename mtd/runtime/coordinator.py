@@ -3,7 +3,8 @@
 One small async actor that every other actor talks to:
 
 * env actors ``await acquire_steps(n)`` before stepping (it returns the steps granted, 0 when
-  the run is over) and ``report_episodes(lines)`` after finishing episodes;
+  the run is over) and ``report_episodes(lines)`` after finishing episodes; one that starts
+  while ``expects_weights()`` waits for the learned weights before its first step;
 * the learner ``await acquire_updates(n)`` before each update, ``set_ready()`` once replay can
   be sampled, ``publish(version, [weights_ref])`` after ``ray.put`` of new weights, and
   ``restore(updates)`` after a restart from a checkpoint;
@@ -95,6 +96,11 @@ class Coordinator:
         self._version = min(self._version, int(updates))
         await self._notify()
 
+    def expects_weights(self) -> bool:
+        """Whether learned weights exist or are on their way (updates were taken, by this run or
+        by the checkpoint a learner restores), so an env actor without them should wait."""
+        return self.limiter.updates > 0 and not self._stopped
+
     def _wake_pollers(self) -> None:
         self._published.set()
         self._published = asyncio.Event()
@@ -105,8 +111,9 @@ class Coordinator:
             self._wake_pollers()
 
     async def latest(self, have_version: int, timeout: float | None = None):
-        """``(version, [ref])`` once weights newer than ``have_version`` exist; None when the
-        run stops first or ``timeout`` seconds (None: no limit) pass without them."""
+        """``[version, [ref]]`` once weights newer than ``have_version`` exist; None when the
+        run stops first or ``timeout`` seconds (None: no limit) pass without them. (A list:
+        Ray's msgpack serializer hands tuples to pickle.)"""
         self._long_polls += timeout is None
         deadline = None if timeout is None else time.monotonic() + timeout
         while not (self._weights is not None and self._version > have_version):
@@ -117,7 +124,7 @@ class Coordinator:
                 await asyncio.wait_for(self._published.wait(), timeout=left)
             except asyncio.TimeoutError:
                 pass
-        return self._version, self._weights
+        return [self._version, self._weights]
 
     def report_episodes(self, lines: list[dict]) -> None:
         for line in lines:

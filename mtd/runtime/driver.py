@@ -37,6 +37,19 @@ STATE = "state.json"
 RESTART = {"max_restarts": -1, "max_task_retries": -1}
 
 
+class RunError(RuntimeError):
+    """A run that cannot go on (an actor's task failed with an error, not a death that Ray
+    restarts): the message names the actor and the error. The learner's final checkpoint and
+    ``summary.json`` are written first where the learner is still alive."""
+
+
+def _first_line(exc: BaseException) -> str:
+    """The innermost error of a Ray task failure, one line."""
+    cause = getattr(exc, "cause", None) or exc
+    text = " ".join(f"{type(cause).__name__}: {cause}".split())
+    return text[:400]
+
+
 def read_state(run_dir: Path) -> dict:
     """The counters a stopped run left (``state.json``), or zeros for a new run."""
     state = runlog._read_json(Path(run_dir) / STATE) or {}
@@ -98,7 +111,7 @@ def actor_name(run_dir: Path, role: str) -> str:
 
 
 def start_actors(cfg: Config, spec: dict, strategy: str, run_dir: Path, seed: int,
-                 budget: int, inserts: int = 0, updates: int = 0) -> Run:
+                 budget: int, inserts: int = 0, updates: int = 0, segment: int = 0) -> Run:
     cfg_dict = config_to_dict(cfg)
     r = cfg.run
     name = lambda role: {"name": actor_name(run_dir, role)}  # noqa: E731
@@ -118,7 +131,7 @@ def start_actors(cfg: Config, spec: dict, strategy: str, run_dir: Path, seed: in
         cfg_dict, spec, str(run_dir), coordinator, shards, seed, "cuda" if gpu else "cpu")
     env_cls = ray.remote(num_cpus=1, scheduling_strategy="SPREAD", **RESTART)(EnvActor)
     env_actors = [env_cls.options(**name(f"env-{i}")).remote(
-                      i, cfg_dict, spec, coordinator, shards, seed)
+                      i, cfg_dict, spec, coordinator, shards, seed, segment=segment)
                   for i in range(r.num_env_actors)]
     evaluator = None
     if r.eval_every > 0:
@@ -164,14 +177,27 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
         state = read_state(run_dir)
         updates = _learner_updates(run_dir)
         log(f"resuming {run_dir} at {state['env_steps']} env steps, {updates} updates")
+        # run.json follows the run: the config and budget it goes on with (so that the next
+        # --resume starts from them, not from the first start's), and one entry per resume
+        info = runlog.read_run_info(run_dir)
+        resumes = [*info.get("resumes", []), {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                                               "env_steps": state["env_steps"],
+                                               "updates": updates}]
+        runlog.write_run_info(run_dir, {**info, "config": cfg, "steps": int(steps),
+                                        "resumes": resumes})
+        segment = len(resumes)
     else:
         make_dirs(run_dir)
         runlog.write_run_info(run_dir, runlog.make_run_info(
             strategy, seed, cfg, config_name, steps, spec["task_names"]))
-        state, updates = {"env_steps": 0}, 0
-    run = start_actors(cfg, spec, strategy, run_dir, seed, steps, state["env_steps"], updates)
+        state, updates, segment = {"env_steps": 0}, 0, 0
+    run = start_actors(cfg, spec, strategy, run_dir, seed, steps, state["env_steps"], updates,
+                       segment)
     learner_ref = run.learner.run.remote()
     env_refs = [a.run.remote() for a in run.env_actors]
+    env_of = {ref: i for i, ref in enumerate(env_refs)}
+    watching = list(env_refs)  # env actors' tasks not yet finished
+    failure = None
     if run.evaluator is not None:
         run.evaluator.run.remote()
     tracker = runlog.EpisodeTracker(spec["task_names"])
@@ -206,6 +232,20 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
 
             while True:
                 done, _ = ray.wait([learner_ref], timeout=poll_s)
+                # An env actor's task that ends with an error (a shard refusing its episodes:
+                # a full disk, an unwritable directory) is not retried by Ray, which restarts
+                # dead actors only: stop the run and say why, rather than wait for steps that
+                # no actor takes.
+                ended, watching = (ray.wait(watching, num_returns=len(watching), timeout=0)
+                                   if watching else ([], []))
+                for ref in ended:
+                    try:
+                        ray.get(ref)
+                    except Exception as exc:
+                        if failure is None:
+                            failure = f"env actor {env_of[ref]} failed: {_first_line(exc)}"
+                            log(f"\nstopping: {failure}")
+                            ray.get(run.coordinator.stop.remote())
                 status = ray.get(run.coordinator.status.remote())
                 lines = record(ray.get(run.coordinator.drain_episodes.remote()))
                 for line in lines:  # policy lag of episodes collected with learned weights
@@ -233,8 +273,16 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
                     ray.get(run.coordinator.stop.remote())
                 if done:
                     break
-            learner_info = ray.get(learner_ref)
-            actor_infos = ray.get(env_refs)
+            try:
+                learner_info = ray.get(learner_ref)
+            except Exception as exc:
+                raise RunError(f"the learner failed: {_first_line(exc)}") from exc
+            actor_infos = []
+            for ref in env_refs:
+                try:
+                    actor_infos.append(ray.get(ref))
+                except Exception as exc:
+                    failure = failure or f"env actor {env_of[ref]} failed: {_first_line(exc)}"
             record(ray.get(run.coordinator.drain_episodes.remote()))
             status = ray.get(run.coordinator.status.remote())
             shard_stats = ray.get([s.stats.remote() for s in run.shards])
@@ -249,7 +297,8 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
     summary = runlog.write_summary(
         run_dir, strategy=strategy, seed=seed, config=cfg, env_steps=status["env_steps"],
         updates=status["updates"], train_ratio_achieved=status["ratio"],
-        train_ratio_target=status["target_ratio"], finished=finished and not stopped_by_signal,
+        train_ratio_target=status["target_ratio"],
+        finished=finished and not stopped_by_signal and failure is None,
         wall_time_s=time.time() - t_start, task_names=spec["task_names"],
         learner_wait_fraction=learner_info.get("wait_fraction"),
         learner_updates_per_s=learner_info.get("updates_per_s"),
@@ -264,7 +313,10 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
         replay_per_variation=_sum_dicts(s["per_variation"] for s in shard_stats),
         policy_lag_mean=lag[0] / lag[1] if lag[1] else None,
         weights_long_polls=status["weights_long_polls"],
-        stopped_by_signal=stopped_by_signal)
+        stopped_by_signal=stopped_by_signal, error=failure)
+    if failure is not None:
+        raise RunError(f"{failure} (the learner's checkpoint and summary.json were written; "
+                       f"fix the cause and continue with --resume {run_dir})")
     return summary
 
 

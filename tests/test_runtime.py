@@ -72,6 +72,49 @@ def test_shard_actor_weighting_and_the_learners_split(tmp_path, prioritize):
     assert not ray.is_initialized()  # plain Python started no Ray of its own
 
 
+def test_the_learner_samples_around_a_shard_without_candidates(tmp_path, monkeypatch):
+    """Under fc a shard whose episodes complete nothing has no window to give: it answers
+    [None, size with candidates False] (it raised, which failed the learner) and the learner
+    takes the whole batch from the other shards; when no shard can give one, the learner
+    fails naming why. Plain Python: handles stand in for Ray's."""
+    import numpy as np
+
+    from mtd.records import encode
+    from mtd.replay import NoCandidateError
+    from mtd.runtime import actors
+
+    rng = np.random.default_rng(3)
+    good = actors.ShardActor(10_000, str(tmp_path / "s0"), "fc", 0)
+    barren = actors.ShardActor(10_000, str(tmp_path / "s1"), "fc", 1)
+    while good.size()["episodes"] < 5:
+        record = random_episode(rng, max_steps=30, p_death=0, p_complete=0.3)
+        if record["task_completed"].any():
+            good.add(encode(record))
+    for _ in range(5):
+        barren.add(encode(random_episode(rng, max_steps=30, p_death=0, p_complete=0)))
+    part, size = barren.sample(4, 5)
+    assert part is None and size["candidates"] is False and "no candidate" in size["error"]
+
+    monkeypatch.setattr(actors.ray, "get", lambda x, **kw: x)
+    learner = actors.Learner.__new__(actors.Learner)
+    learner.cfg = load_config("test", ["replay.batch=16", "replay.length=5"])
+    learner.shards = [_Handle(size=good.size, sample=good.sample),
+                      _Handle(size=barren.size, sample=barren.sample)]
+    learner.rng, learner._sizes, learner._size_key = rng, None, "steps"
+    learner._requests, learner._barren = 0, {}
+    batch, tries = None, 0
+    while batch is None:
+        tries += 1
+        batch = learner._gather(learner._request())
+    assert batch["image"].shape[:2] == (16, 5) and tries <= 2
+    assert list(learner._barren) == [1]
+    learner.shards[0] = learner.shards[1]  # now neither shard has a candidate
+    learner._sizes = None
+    with pytest.raises(NoCandidateError, match="no replay shard can be sampled: shard 1"):
+        for _ in range(3):
+            learner._gather(learner._request())
+
+
 class _Handle:
     """A stand-in for a Ray actor handle: ``handle.method.remote(*args)`` calls ``fn``."""
 

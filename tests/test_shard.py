@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from mtd.records import REQUIRED, RecordError, encode
-from mtd.replay import STEP_KEYS, VARIATIONS, ReplayShard, candidates, relabel
+from mtd.replay import (STEP_KEYS, VARIATIONS, NoCandidateError, ReplayShard, candidates,
+                        relabel)
 from mtd.replay import sampler
 from mtd.replay.taxonomy import allowed_table, event_indices
 from mtd.replay import storage
@@ -382,9 +383,13 @@ def test_no_candidate_anywhere_is_a_clear_error():
                                              r"any window start \(L=3\) of the 1 episodes"):
             shard.sample(4, 3, "NaNc")
     no_completion = ReplayShard_with([fixed_episode([0] * 6, [], k=2)])
-    with pytest.raises(ValueError, match="strategy 'fc'"):
+    with pytest.raises(NoCandidateError, match="strategy 'fc'"):  # a ValueError
         no_completion.sample(2, 2, "fc")
-    with pytest.raises(ValueError, match="the empty strategy has no candidates"):
+    from mtd.replay import taxonomy
+
+    taxonomy._WARNED.discard(frozenset())  # warned once per process: maybe by another test
+    with pytest.warns(UserWarning, match="is empty"), \
+            pytest.raises(ValueError, match="the empty strategy has no candidates"):
         shard.sample(2, 2, frozenset())
 
 

@@ -7,12 +7,13 @@ samples relabeled batches under a strategy.
 """
 
 from mtd.replay.relabel import STEP_KEYS, relabel
-from mtd.replay.shard import ReplayShard
+from mtd.replay.shard import NoCandidateError, ReplayShard
 from mtd.replay.taxonomy import (STRATEGIES, VARIATIONS, Timing, candidates, parse_strategy,
                                  timings)
 
 __all__ = [
     "ReplayShard",
+    "NoCandidateError",
     "relabel",
     "STEP_KEYS",
     "parse_strategy",

@@ -47,7 +47,11 @@ from mtd.replay.sampler import draw, pairs_with_candidates, start_counts
 from mtd.replay.taxonomy import (PAST_COMPLETED, VARIATIONS, StrategySpec, allowed_table,
                                  event_indices, parse_strategy, strategy_name)
 
-__all__ = ["ReplayShard"]
+__all__ = ["ReplayShard", "NoCandidateError"]
+
+
+class NoCandidateError(ValueError):
+    """The strategy has no candidate task at any window start of the shard's episodes."""
 
 
 class _Episode:
@@ -344,7 +348,7 @@ class ReplayShard:
                 self._exact_cache = (key,) + pairs
             if not self._exact_cache[1].size:
                 spec = "+".join(v for v in VARIATIONS if v in variations)
-                raise ValueError(
+                raise NoCandidateError(
                     f"strategy {strategy_name(variations)!r} ({spec}) has no candidate task at "
                     f"any window start (L={length}) of the {self.num_episodes} episodes "
                     f"({self.num_steps} steps) in this shard")

@@ -29,7 +29,7 @@ from mtd.config import config_from_dict, learner_threads
 from mtd.envs import make_env
 from mtd.loop import Collector
 from mtd.records import decode, encode
-from mtd.replay import ReplayShard, parse_strategy
+from mtd.replay import NoCandidateError, ReplayShard, parse_strategy
 
 CHECKPOINT = "latest.ckpt"
 LEARNER_STATE = "learner.json"
@@ -246,12 +246,17 @@ class ShardActor:
 
     def sample(self, batch: int, length: int) -> list:
         """``[encoded batch, size]``: the batch dict as ``mtd.records.encode`` bytes, and
-        :meth:`size`; ``[None, size]`` while the shard holds no episode. A list, not a tuple:
-        Ray's msgpack serializer hands tuples to pickle."""
+        :meth:`size`; ``[None, size]`` while the shard holds no episode, and with
+        ``size["candidates"]`` False while none of its windows has a candidate task under the
+        strategy (the learner then samples the other shards). A list, not a tuple: Ray's
+        msgpack serializer hands tuples to pickle."""
         if self.shard.num_episodes == 0 or batch <= 0:
             return [None, self.size()]
-        out = self.shard.sample(batch, length, self.strategy,
-                                prioritize_ends=self.prioritize_ends)
+        try:
+            out = self.shard.sample(batch, length, self.strategy,
+                                    prioritize_ends=self.prioritize_ends)
+        except NoCandidateError as exc:
+            return [None, {**self.size(), "candidates": False, "error": str(exc)}]
         return [encode(out), self.size()]
 
     def stats(self) -> dict:
@@ -308,6 +313,7 @@ class Learner:
         self._sizes: list[int] | None = None  # steps (or episodes) per shard, last reported
         self._size_key = "episodes" if self.cfg.replay.prioritize_ends else "steps"
         self._requests = 0
+        self._barren: dict[int, str] = {}  # shards without a candidate window: why
         self.wait_s = 0.0
         self.train_s = 0.0
 
@@ -323,22 +329,35 @@ class Learner:
         """Sample calls for the next batch, shared out by the steps (under
         ``replay.prioritize_ends``: the episodes) each shard holds. Sizes come back with every
         sample reply; the shards are polled only while one holds nothing yet, and every 50
-        batches (so a shard left out is seen again)."""
+        batches (so a shard left out is seen again). A shard whose episodes have no candidate
+        window under the strategy is left out until then; when every shard holding episodes
+        is, the strategy cannot be sampled and the learner fails with the shards' reason."""
         self._requests += 1
         if self._sizes is None or 0 in self._sizes or self._requests % 50 == 0:
             self._sizes = [s[self._size_key]
                            for s in ray.get([s.size.remote() for s in self.shards])]
-        shares = _split(self.cfg.replay.batch, self._sizes, self.rng)
+        if self._requests % 50 == 0:
+            self._barren.clear()
+        sizes = [0 if i in self._barren else n for i, n in enumerate(self._sizes)]
+        if self._barren and not any(sizes):
+            raise NoCandidateError(f"no replay shard can be sampled: "
+                                   f"{'; '.join(self._barren.values())}")
+        shares = _split(self.cfg.replay.batch, sizes, self.rng)
         return [(i, self.shards[i].sample.remote(n, self.cfg.replay.length))
                 for i, n in enumerate(shares) if n > 0]
 
     def _gather(self, pending) -> dict | None:
-        parts = []
+        """The batch of ``pending``'s parts; None when a part is missing (the caller asks
+        again, without a shard that turned out to have no candidate window)."""
+        parts, whole = [], True
         for (i, _), (part, size) in zip(pending, ray.get([ref for _, ref in pending])):
             self._sizes[i] = size[self._size_key]
             if part is not None:
                 parts.append(decode(part))
-        return _concat(parts) if parts else None
+            elif size.get("candidates", True) is False:
+                self._barren[i] = f"shard {i}: {size['error']}"
+                whole = False
+        return _concat(parts) if parts and whole else None
 
     def _wait_for_data(self) -> None:
         while True:

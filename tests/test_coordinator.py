@@ -80,3 +80,23 @@ def test_env_actors_are_told_to_wait_for_weights_once_updates_exist():
         return seen
 
     assert asyncio.run(scenario()) == [False, True, False, False]
+
+
+def test_a_dead_learners_waiting_call_grants_nothing_after_a_restore():
+    """A learner killed while its acquire_updates waits leaves the call running in the
+    coordinator; once the restarted learner has restored, that call must not count an update
+    no learner takes (the reviewer saw the limiter at 81 against a learner at 80)."""
+    async def scenario():
+        c = Coordinator(train_every=5, prefill=10, budget=1000, tolerance=0.05)
+        old = await c.restore(0)
+        await c.set_ready()
+        waiting = asyncio.create_task(c.acquire_updates(1, old))  # no env steps yet: waits
+        await asyncio.sleep(0.05)
+        new = await c.restore(0)  # the learner died and its restart restored
+        c.limiter.inserts = 10 + 5 * 3  # env steps for 3 updates arrive
+        await c._notify()
+        stale = await asyncio.wait_for(waiting, timeout=5)
+        fresh = await c.acquire_updates(1, new)
+        return old != new, stale, fresh, c.limiter.updates
+
+    assert asyncio.run(scenario()) == (True, 0, 1, 1)

@@ -308,7 +308,7 @@ class Learner:
         if (self.ckpt_dir / CHECKPOINT).is_file():
             self.agent.load(self.ckpt_dir / CHECKPOINT)
             self.restored = True
-        ray.get(coordinator.restore.remote(self.agent.updates))
+        self.epoch = ray.get(coordinator.restore.remote(self.agent.updates))
         self._writer = None
         self._sizes: list[int] | None = None  # steps (or episodes) per shard, last reported
         self._size_key = "episodes" if self.cfg.replay.prioritize_ends else "steps"
@@ -389,7 +389,7 @@ class Learner:
         lags = collections.deque(maxlen=100)
         while True:
             t0 = time.perf_counter()
-            granted = ray.get(self.coordinator.acquire_updates.remote(1))
+            granted = ray.get(self.coordinator.acquire_updates.remote(1, self.epoch))
             if granted <= 0:
                 break
             batch = None

@@ -44,6 +44,7 @@ class Coordinator:
         self._started = time.time()
         self._published = asyncio.Event()  # set and replaced on every publish and on stop
         self._long_polls = 0  # latest() calls without a timeout (the env actors')
+        self._epoch = 0  # one more per restore(): the learner incarnation grants belong to
 
     async def _wait_for(self, predicate) -> None:
         async with self._cond:
@@ -71,13 +72,16 @@ class Coordinator:
         await self._notify()
         return granted
 
-    async def acquire_updates(self, n: int = 1) -> int:
-        """Grants up to ``n`` updates, waiting for env steps; 0: the run is over or stopped."""
+    async def acquire_updates(self, n: int = 1, epoch: int | None = None) -> int:
+        """Grants up to ``n`` updates, waiting for env steps; 0: the run is over or stopped.
+        ``epoch`` is what the caller's :meth:`restore` returned: a call still waiting from a
+        learner that died and was restored since gets 0 (it would count an update that no
+        learner takes)."""
         lim = self.limiter
         t0 = time.perf_counter()
         await self._wait_for(lambda: lim.sample_allowance() > 0 or lim.done)
         self._learner_wait += time.perf_counter() - t0
-        if self._stopped:
+        if self._stopped or (epoch is not None and epoch != self._epoch):
             return 0
         granted = lim.grant_updates(n)
         await self._notify()
@@ -87,14 +91,17 @@ class Coordinator:
         self.limiter.ready = True
         await self._notify()
 
-    async def restore(self, updates: int) -> None:
-        """A restarted learner resumes from its checkpoint's update count. The weights its
-        predecessor published died with it (their owner), so they are dropped, and the new
-        learner's first publish is accepted even below the last published version."""
+    async def restore(self, updates: int) -> int:
+        """A (re)started learner resumes from its checkpoint's update count; returns its epoch
+        for :meth:`acquire_updates`. The weights its predecessor published died with it (their
+        owner), so they are dropped, and the new learner's first publish is accepted even
+        below the last published version."""
+        self._epoch += 1
         self.limiter.updates = int(updates)
         self._weights = None
         self._version = min(self._version, int(updates))
         await self._notify()
+        return self._epoch
 
     def expects_weights(self) -> bool:
         """Whether learned weights exist or are on their way (updates were taken, by this run or

@@ -15,6 +15,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import difflib
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -262,7 +263,11 @@ def apply_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
 
 
 def _resolve(name_or_path: str | Path) -> Path:
+    """A preset's file for a bare preset name (whatever the working directory holds: a
+    folder named ``paper`` there must not hide the preset), else the path given."""
     path = Path(name_or_path)
+    if str(name_or_path) in PRESETS and path.suffix == "" and path.name == str(name_or_path):
+        return CONFIG_DIR / f"{name_or_path}.yaml"
     if path.suffix in (".yaml", ".yml") or path.exists():
         if not path.is_file():
             raise ConfigError(f"config file {str(path)!r} does not exist (presets: "
@@ -328,7 +333,53 @@ def learner_threads(run: "RunConfig") -> int:
     return run.learner_threads or run.learner_cpus
 
 
+# (key, low, high, low inclusive, high inclusive): ranges of values that typecheck but break
+# a run later (an optimiser refusing its learning rate inside the learner actor, a rate
+# limiter refusing its tolerance inside the coordinator) or train on NaN (a discount of 2)
+_RANGES = (
+    ("optim.model_lr", 0, None, False, False), ("optim.actor_lr", 0, None, False, False),
+    ("optim.critic_lr", 0, None, False, False), ("optim.eps", 0, None, False, False),
+    ("optim.grad_clip", 0, None, False, False), ("optim.weight_decay", 0, None, True, False),
+    ("behavior.discount", 0, 1, False, True), ("behavior.lambda_", 0, 1, True, True),
+    ("behavior.actor_entropy", 0, None, True, False), ("behavior.horizon", 2, None, True, False),
+    ("loss.kl_free", 0, None, True, False), ("loss.kl_scale", 0, None, True, False),
+    ("loss.image_scale", 0, None, True, False), ("loss.reward_scale", 0, None, True, False),
+    ("loss.cont_scale", 0, None, True, False), ("loss.task_scale", 0, None, True, False),
+    ("model.mlp_layers", 1, None, True, False), ("run.ratio_tolerance", 0, 1, False, False),
+    ("run.eval_every", 0, None, True, False), ("run.eval_episodes", 1, None, True, False),
+)
+
+
+def _range_text(low, high, low_in, high_in) -> str:
+    if high is None:
+        return f"{'>=' if low_in else '>'} {low}"
+    return f"in {'[' if low_in else '('}{low}, {high}{']' if high_in else ')'}"
+
+
+def _check_ranges(cfg: Config) -> None:
+    for section in _fields(Config):
+        for f in dataclasses.fields(getattr(cfg, section)):
+            value = getattr(getattr(cfg, section), f.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ConfigError(f"config key '{section}.{f.name}' must be a finite number, "
+                                  f"got {value!r}")
+    for key, low, high, low_in, high_in in _RANGES:
+        section, name = key.split(".")
+        value = getattr(getattr(cfg, section), name)
+        ok = (value >= low if low_in else value > low) and (
+            high is None or (value <= high if high_in else value < high))
+        if not ok:
+            raise ConfigError(f"config key {key!r} must be "
+                              f"{_range_text(low, high, low_in, high_in)}, got {value!r}")
+    for key in ("area", "size"):
+        sizes = getattr(cfg.env, key)
+        if min(sizes) < 1:
+            raise ConfigError(f"config key 'env.{key}' must be two positive sizes, got "
+                              f"{list(sizes)}")
+
+
 def _check(cfg: Config) -> None:
+    _check_ranges(cfg)
     for key, choices in _CHOICES.items():
         section, name = key.split(".")
         value = getattr(getattr(cfg, section), name)

@@ -149,3 +149,46 @@ def test_learner_threads_default_to_learner_cpus():
     assert learner_threads(load_config("test", ["run.learner_cpus=3"]).run) == 3
     assert learner_threads(load_config("laptop").run) == 2  # on its 1 reserved CPU
     assert load_config("laptop").run.learner_cpus == 1
+
+
+@pytest.mark.parametrize("override, match", [
+    ("optim.model_lr=-1", "'optim.model_lr' must be > 0, got -1.0"),
+    ("optim.eps=0", "'optim.eps' must be > 0"),
+    ("optim.grad_clip=-1", "'optim.grad_clip' must be > 0"),
+    ("optim.weight_decay=-1", "'optim.weight_decay' must be >= 0"),
+    ("optim.model_lr=nan", "'optim.model_lr' must be a finite number, got nan"),
+    ("optim.actor_lr=infinity", "'optim.actor_lr' must be a finite number, got inf"),
+    ("env.health_reward=nan", "'env.health_reward' must be a finite number"),
+    ("behavior.discount=2", r"'behavior.discount' must be in \(0, 1\], got 2.0"),
+    ("behavior.discount=0", r"'behavior.discount' must be in \(0, 1\]"),
+    ("behavior.lambda_=3", r"'behavior.lambda_' must be in \[0, 1\]"),
+    ("behavior.actor_entropy=-1", "'behavior.actor_entropy' must be >= 0"),
+    ("behavior.horizon=1", "'behavior.horizon' must be >= 2, got 1"),
+    ("loss.kl_free=-1", "'loss.kl_free' must be >= 0"),
+    ("loss.task_scale=-1", "'loss.task_scale' must be >= 0"),
+    ("model.mlp_layers=0", "'model.mlp_layers' must be >= 1"),
+    ("run.ratio_tolerance=0", r"'run.ratio_tolerance' must be in \(0, 1\), got 0.0"),
+    ("run.ratio_tolerance=1.5", r"'run.ratio_tolerance' must be in \(0, 1\)"),
+    ("run.eval_every=-3", "'run.eval_every' must be >= 0, got -3"),
+    ("run.eval_episodes=0", "'run.eval_episodes' must be >= 1, got 0"),
+    ("env.size=[0,0]", r"'env.size' must be two positive sizes, got \[0, 0\]"),
+    ("env.area=[-64,64]", "'env.area' must be two positive sizes"),
+])
+def test_values_that_would_break_a_run_later_are_refused(override, match):
+    """Values of the right type that would fail inside an actor after Ray started (Adam
+    refusing a learning rate, the rate limiter its tolerance) or train on NaN."""
+    with pytest.raises(ConfigError, match=match):
+        load_config("test", [override])
+    for ok in ("behavior.discount=1", "behavior.lambda_=0", "loss.kl_scale=0",
+               "run.eval_every=0"):
+        load_config("test", [ok])
+
+
+def test_a_folder_named_like_a_preset_does_not_hide_it(tmp_path, monkeypatch):
+    (tmp_path / "paper").mkdir()
+    (tmp_path / "test").mkdir()
+    monkeypatch.chdir(tmp_path)
+    assert load_config("paper").model.deter == 1024
+    assert load_config("tiny").env.kind == "tiny"  # its base: test, a preset too
+    (tmp_path / "mine.yaml").write_text("base: paper\nmodel:\n  deter: 512\n")
+    assert load_config("mine.yaml").model.deter == 512  # paths still work

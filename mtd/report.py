@@ -21,7 +21,7 @@ import dataclasses
 import sys
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -49,6 +49,7 @@ class RunData:
     eval_result: dict | None
     covered: int  # env step of the last counted training episode
     label: str = ""
+    failure: str = ""  # why the run failed, when its launcher (mtd.sweep) knows
 
     @property
     def strategy(self) -> str:
@@ -66,6 +67,9 @@ class RunData:
 
     @property
     def status(self) -> str:
+        error = self.failure or (self.summary or {}).get("error")
+        if error:
+            return f"failed: {' '.join(str(error).split())[:120]}"
         if self.summary is None:
             return "running"
         return "finished" if self.summary.get("finished") else "stopped"
@@ -210,8 +214,9 @@ def _runs_section(runs: Sequence[RunData], steps: int | None) -> list[str]:
                               if steps else "") +
            ". *env steps (run)*: from `summary.json`; — while the run has not written one. "
            "*status*: finished, stopped (summary written, budget not reached; `--resume` "
-           "continues it) or running (no `summary.json` yet; flagged when nothing in the run "
-           f"directory changed for {STALE_S // 60} min).", ""]
+           "continues it), failed (the run's error, from `summary.json` or the sweep that "
+           "launched it; its episodes so far are counted) or running (no `summary.json` yet; "
+           f"flagged when nothing in the run directory changed for {STALE_S // 60} min).", ""]
     out += _table(["strategy", "seed", "run", "config", "budget", "env steps covered",
                    "env steps (run)", "episodes", "status"], rows, "lrllrrrrl")
     empty = [r.label for r in runs if r.result is None]
@@ -225,6 +230,19 @@ def _runs_section(runs: Sequence[RunData], steps: int | None) -> list[str]:
     if mixed:
         out += ["", f"**Warning**: strategies {', '.join(mixed)} mix runs of different "
                     "configs; their means compare unlike runs."]
+    budgets, seeds = {}, {}
+    for r in runs:
+        budgets.setdefault(r.strategy, set()).add(int(r.info.get("steps", 0)))
+        seeds.setdefault(r.strategy, []).append(r.seed)
+    mixed = [s for s, b in budgets.items() if len(b) > 1]
+    if mixed:
+        out += ["", f"**Warning**: strategies {', '.join(mixed)} mix runs of different "
+                    "budgets (e.g. the paper's 200k and 1M stages); their means average "
+                    "unlike runs: report each stage on its own, or pass `--steps`."]
+    repeated = [s for s, n in seeds.items() if len(n) > len(set(n))]
+    if repeated:
+        out += ["", f"**Warning**: strategies {', '.join(repeated)} hold several runs of one "
+                    "seed; they count as separate seeds in the means and deviations."]
     return out
 
 
@@ -405,11 +423,16 @@ def _labels(runs: Sequence[RunData]) -> None:
             r.label = f"{r.label}-{n + 1}"
 
 
-def build_report(paths: Sequence[str | Path], steps: int | None = None) -> tuple[list, dict, dict]:
-    """Loads and scores the runs: (runs, training aggregate, evaluation aggregate)."""
+def build_report(paths: Sequence[str | Path], steps: int | None = None,
+                 failed: Mapping[str | Path, str] | None = None) -> tuple[list, dict, dict]:
+    """Loads and scores the runs: (runs, training aggregate, evaluation aggregate).
+    ``failed`` maps run directories to why they failed (what :mod:`mtd.sweep` saw)."""
     if steps is not None and steps <= 0:
         raise ValueError(f"--steps must be positive, got {steps}")
     runs = [load_run(p, steps) for p in expand_paths(paths)]
+    why = {Path(p).resolve(): str(text) for p, text in (failed or {}).items()}
+    for r in runs:
+        r.failure = why.get(r.path.resolve(), "")
     names = {tuple(r.info["task_names"]) for r in runs}
     if len(names) > 1:
         raise runlog.RunDirError("the runs have different task sets; report them separately")
@@ -419,11 +442,12 @@ def build_report(paths: Sequence[str | Path], steps: int | None = None) -> tuple
 
 
 def write_report(paths: Sequence[str | Path], out: str | Path, steps: int | None = None,
-                 window: int = 100, curves: str = "all") -> dict:
+                 window: int = 100, curves: str = "all",
+                 failed: Mapping[str | Path, str] | None = None) -> dict:
     """Writes report.md, report.json and the PNGs to ``out``; returns report.json's dict."""
     if curves not in ("all", "first", "none"):
         raise ValueError(f"curves must be all, first or none; got {curves!r}")
-    runs, agg, eval_agg = build_report(paths, steps)
+    runs, agg, eval_agg = build_report(paths, steps, failed)
     task_names = list(runs[0].info["task_names"])
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -217,8 +217,34 @@ def read_stats(path: str | os.PathLike) -> list[dict]:
             raise RunDirError(f"{path}:{number}: not a JSON line ({exc})") from None
         if not isinstance(obj, dict) or "length" not in obj:
             raise RunDirError(f"{path}:{number}: not an episode stats line")
+        problem = _line_problem(obj)
+        if problem:
+            raise RunDirError(f"{path}:{number}: {problem}")
         out.append(obj)
     return out
+
+
+def _line_problem(line: Mapping[str, Any]) -> str:
+    """What makes a stats line unusable by the scores ('' when nothing)."""
+    def number(value, integral):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return False
+        return math.isfinite(value) and (not integral or float(value).is_integer())
+
+    for key, integral, required in (("length", True, True), ("reward", False, True),
+                                    ("env_step", True, False)):
+        if key not in line:
+            if required:
+                return f"stats line lacks {key!r}"
+            continue
+        if not number(line[key], integral):
+            return f"stats line has {key}={line[key]!r}; expected a finite " + \
+                ("integer" if integral else "number")
+    for key in ("completed", "assigned", "completed_while_assigned"):
+        value = line.get(key, [])
+        if not isinstance(value, list) or not all(isinstance(n, str) for n in value):
+            return f"stats line has {key}={value!r}; expected a list of task names"
+    return ""
 
 
 def summaries_from_stats(lines: Iterable[Mapping[str, Any]],
@@ -244,8 +270,9 @@ def summaries_from_stats(lines: Iterable[Mapping[str, Any]],
         for key in keys:
             for name in line.get(key, ()):
                 if name not in index:
-                    raise RunDirError(f"stats line names task {name!r}, not one of the run's "
-                                      f"{k} tasks")
+                    raise RunDirError(f"stats line of episode {len(out) + 1} names task "
+                                      f"{name!r}, not one of the run's {k} tasks "
+                                      f"({', '.join(task_names[:3])}, ...)")
                 flags[key][index[name]] = True
         out.append({**flags, "length": int(line["length"]), "reward": float(line["reward"])})
     return out

@@ -128,9 +128,14 @@ def _differences(info: Mapping, spec: RunSpec, steps: int, config_name: str,
     for section, values in config.items():
         have = (info.get("config") or {}).get(section) or {}
         for key, value in values.items():
-            if key in have and have[key] != value:
+            if key in have and _plain(have[key]) != _plain(value):
                 diffs.append(f"{section}.{key}={have[key]!r} (asked {value!r})")
     return diffs
+
+
+def _plain(value):
+    """Config values as run.json holds them (tuples are JSON lists)."""
+    return [_plain(v) for v in value] if isinstance(value, (list, tuple)) else value
 
 
 def run_state(spec: RunSpec, steps: int, config_name: str, config: Mapping) -> str:
@@ -140,8 +145,8 @@ def run_state(spec: RunSpec, steps: int, config_name: str, config: Mapping) -> s
     if not path.exists():
         return "new"
     if not runlog.is_run_dir(path):
-        if path.is_dir() and not any(path.iterdir()):
-            return "new"
+        if path.is_dir() and not [p for p in path.iterdir() if p.name != "launch.lock"]:
+            return "new"  # empty, or left by a launch that stopped before writing run.json
         raise SweepError(f"{path} exists but is not a run directory (no {runlog.RUN_INFO}); "
                          "move it away or use another --logdir")
     try:
@@ -256,12 +261,14 @@ def run_sweep(strategies: Sequence[str] | str, seeds: int | Sequence[int], steps
     if steps <= cfg.replay.prefill:  # as mtd.launch: every run would exit 2
         raise SweepError(f"--steps {steps} must exceed the prefill of {cfg.replay.prefill} env "
                          "steps (replay.prefill) for the learner to train")
-    overrides_dict = _override_dict(overrides)
+    # the whole config a run of this sweep would have, against each stored run.json (an
+    # edited YAML or a dropped --set is a different run too)
+    asked_config = config_to_dict(cfg)
     launch = list(launch_cmd) if launch_cmd else _default_launch()
     logdir = Path(logdir)
     runs = plan(names, seed_list, logdir)
     for spec in runs:
-        spec.state = run_state(spec, steps, str(config), overrides_dict)
+        spec.state = run_state(spec, steps, str(config), asked_config)
     address = address or None
     cluster = address or os.environ.get("RAY_ADDRESS") or None
     if cluster == "local":  # every run starts its own embedded Ray
@@ -290,7 +297,7 @@ def run_sweep(strategies: Sequence[str] | str, seeds: int | Sequence[int], steps
 
     handlers = {}
     try:
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             handlers[sig] = signal.signal(sig, on_signal)
     except ValueError:  # not the main thread: no signal forwarding
         pass
@@ -335,19 +342,6 @@ def run_sweep(strategies: Sequence[str] | str, seeds: int | Sequence[int], steps
     return 1 if failed or finished < len(runs) else 0
 
 
-def _override_dict(overrides: Sequence[str]) -> dict[str, dict]:
-    """``--set`` items as the nested dict run.json would show them (parsed like the config)."""
-    from mtd.config import Config, apply_overrides
-
-    changed = config_to_dict(apply_overrides(Config(), overrides))
-    out: dict[str, dict] = {}
-    for item in overrides:
-        key = item.partition("=")[0].strip()
-        section, _, name = key.partition(".")
-        out.setdefault(section, {})[name] = changed[section][name]
-    return out
-
-
 def _finish(spec: RunSpec, logs: Path, log) -> None:
     rc = spec.proc.returncode
     took = _fmt_time(time.monotonic() - spec.started)
@@ -368,6 +362,9 @@ def _finish(spec: RunSpec, logs: Path, log) -> None:
 
 
 def _stop(running: list[RunSpec], timeout_s: float, logs: Path, log) -> None:
+    for spec in [r for r in running if r.proc.poll() is not None]:
+        running.remove(spec)  # exited between the last poll and the signal: its own result
+        _finish(spec, logs, log)
     for spec in running:
         try:
             os.killpg(spec.proc.pid, signal.SIGTERM)
@@ -403,7 +400,9 @@ def _report(runs: Sequence[RunSpec], logdir: Path, steps: int, log) -> None:
         log("sweep: no run directories yet; no report")
         return
     try:
-        report.write_report(dirs, logdir / "report", steps=steps)
+        report.write_report(dirs, logdir / "report", steps=steps,
+                            failed={r.path: r.result.partition("failed: ")[2] for r in runs
+                                    if r.result.startswith("failed")})
     except (runlog.RunDirError, ValueError) as exc:
         log(f"sweep: report failed: {exc}")
         return

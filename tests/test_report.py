@@ -241,3 +241,27 @@ def test_runs_with_different_task_sets_are_refused(tmp_path):
                                                               TASKS[:4]))
     with pytest.raises(runlog.RunDirError, match="different task sets"):
         report.build_report([tmp_path])
+
+
+def test_failed_runs_and_mixed_budgets_or_seeds_are_marked(tmp_path):
+    """A run whose summary.json holds an error, or that the sweep saw fail (no summary: it
+    was reported as running), is marked failed; a strategy whose runs mix budgets or repeat a
+    seed gets a warning, since its mean would average unlike runs."""
+    write_synthetic_run(tmp_path / "a", "cpa", 0, 5, steps=200_000)
+    write_synthetic_run(tmp_path / "b", "cpa", 0, 5, steps=1_000_000)  # seed 0 again
+    write_synthetic_run(tmp_path / "c", "nr", 0, 5, finished=None)
+    write_synthetic_run(tmp_path / "d", "nr", 1, 5, finished=False)
+    summary = json.loads((tmp_path / "d" / "summary.json").read_text())
+    summary["error"] = "env actor 0 failed: FileExistsError: [Errno 17] File exists"
+    (tmp_path / "d" / "summary.json").write_text(json.dumps(summary))
+    data = report.write_report([tmp_path / n for n in "abcd"], tmp_path / "out",
+                               curves="none", failed={tmp_path / "c": "exit 3"})
+    status = {Path(r["path"]).name: r["status"] for r in data["runs"]}
+    assert status["c"] == "failed: exit 3"
+    assert status["d"] == ("failed: env actor 0 failed: FileExistsError: [Errno 17] File "
+                           "exists")
+    assert status["a"] == status["b"] == "finished"
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "strategies cpa mix runs of different budgets" in md
+    assert "strategies cpa hold several runs of one seed" in md
+    assert "nr mix runs of different budgets" not in md

@@ -8,6 +8,7 @@ env's assignment rules, written with the real StatsWriter.
 from __future__ import annotations
 
 import json
+import re
 import os
 import subprocess
 import sys
@@ -196,6 +197,23 @@ def test_torn_last_line_is_ignored_and_cut_before_appending(tmp_path):
     with pytest.raises(runlog.RunDirError, match=":2:"):
         runlog.read_stats(path)
     assert runlog.read_stats(tmp_path / "missing.jsonl") == []
+
+
+@pytest.mark.parametrize("line, match", [
+    ('{"length": 5}', "lacks 'reward'"),
+    ('{"length": 5, "reward": null}', "reward=None; expected a finite number"),
+    ('{"length": 5.5, "reward": 0}', "length=5.5; expected a finite integer"),
+    ('{"length": 5, "reward": 0, "env_step": null}', "env_step=None"),
+    ('{"length": 5, "reward": 0, "completed": "wake_up"}', "completed='wake_up'; expected a "
+                                                           "list of task names"),
+])
+def test_malformed_stats_lines_name_the_file_and_line(tmp_path, line, match):
+    """Lines the scores cannot use are refused where they are read, naming the file and the
+    line (they gave a KeyError or a TypeError deep in the report)."""
+    path = tmp_path / "stats.jsonl"
+    path.write_text('{"length": 1, "reward": 0}\n' + line + "\n")
+    with pytest.raises(runlog.RunDirError, match=f"stats.jsonl:2: .*{re.escape(match)}"):
+        runlog.read_stats(path)
 
 
 def test_stats_survive_a_killed_writer_process(tmp_path):

@@ -193,6 +193,16 @@ def test_a_directory_holding_another_run_stops_the_sweep_before_it_starts(tmp_pa
     with pytest.raises(sweep.SweepError, match=r"replay.batch=8 \(asked 4\)"):
         sweep.run_sweep("cpa", 1, 1000, config="test", logdir=logdir, launch_cmd=launch,
                         overrides=["replay.batch=4"], log=quiet)
+    # the whole stored config counts, not only this invocation's --set: a run made with an
+    # override the sweep no longer passes (or an edited YAML of the same name) differs too
+    info = runlog.read_run_info(logdir / "cpa-seed0")
+    info["config"]["run"]["train_every"] = 7
+    runlog.write_run_info(logdir / "cpa-seed0", info)
+    with pytest.raises(sweep.SweepError, match=r"run.train_every=7 \(asked 10\)"):
+        sweep.run_sweep("cpa", 1, 1000, config="test", logdir=logdir, launch_cmd=launch,
+                        log=quiet)
+    info["config"]["run"]["train_every"] = load_config("test").run.train_every
+    runlog.write_run_info(logdir / "cpa-seed0", info)
     (logdir / "nr-seed0").mkdir()
     (logdir / "nr-seed0" / "notes.txt").write_text("mine")
     with pytest.raises(sweep.SweepError, match="not a run directory"):
@@ -232,7 +242,10 @@ def test_bad_input_is_one_line_exit_2_and_creates_nothing(tmp_path, args, messag
     assert not logdir.exists()
 
 
-def test_cli_uses_the_launch_env_var_and_forwards_sigterm(tmp_path, fake):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_cli_uses_the_launch_env_var_and_forwards_sigterm(tmp_path, fake, sig):
+    """SIGTERM or SIGHUP (an ssh session closing) stops the runs cleanly; before, SIGHUP
+    killed the sweep and left its runs going in their own sessions."""
     launch, calls = fake
     logdir = tmp_path / "s"
     proc = subprocess.Popen(
@@ -246,9 +259,9 @@ def test_cli_uses_the_launch_env_var_and_forwards_sigterm(tmp_path, fake):
         assert time.monotonic() < deadline and proc.poll() is None, proc.stdout.read()
         time.sleep(0.05)
     time.sleep(1.0)  # the fakes reach their sleep
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(sig)
     out, _ = proc.communicate(timeout=30)
-    assert proc.returncode == 128 + signal.SIGTERM, out
+    assert proc.returncode == 128 + sig, out
     assert "stopping 2 run(s)" in out
     assert sorted(c["name"] for c in calls() if c["event"] == "sigterm") == ["fc-seed0",
                                                                              "nr-seed0"]
@@ -307,3 +320,19 @@ def test_default_logdir_follows_mtd_launch(monkeypatch, tmp_path):
     assert sweep._default_logdir() == Path.home() / "mtd-runs" / "sweep"
     monkeypatch.setenv("MTD_RUNS_DIR", str(tmp_path))
     assert sweep._default_logdir() == tmp_path / "sweep"
+
+
+def test_a_run_that_finished_just_before_the_stop_keeps_its_result(tmp_path, fake):
+    """_stop looks first: a run whose process exited (finished) between the last poll and
+    the signal is recorded as finished, not stopped."""
+    launch, _ = fake
+    logdir = tmp_path / "s"
+    assert sweep.run_sweep("nr", 1, 1000, config="test", logdir=logdir, parallel=1,
+                           launch_cmd=launch, report=False, poll_s=0.05, log=quiet) == 0
+    spec = sweep.RunSpec("nr", 0, logdir / "nr-seed0")
+    spec.proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    spec.proc.wait()
+    spec.started = time.monotonic()
+    running = [spec]
+    sweep._stop(running, 5, logdir / "logs", quiet)
+    assert spec.result == "finished" and running == []

@@ -4,7 +4,9 @@
 #   ray up cluster/ray-cluster.yaml               # from the repository root
 #   ray attach cluster/ray-cluster.yaml           # a shell on the head, then for example
 #   python -m mtd.sweep --strategies nr,fc,cpa,aa,ac,all --seeds 3 --steps 200000 \
-#       --logdir /mnt/runs/sweep --address auto --parallel 6
+#       --set run.device=cuda --logdir /mnt/runs/sweep --address auto --parallel 6
+#   (run.device=cuda: the learner asks for a GPU even before a gpu_worker is up, so the
+#   autoscaler starts one; auto would take the CPU of a cluster with no GPU node yet)
 #   ray down cluster/ray-cluster.yaml
 #
 # Node types (a run of configs/paper.yaml asks for one GPU and run.learner_cpus CPUs for the

@@ -17,7 +17,7 @@ metadata:
   name: mtd-ac-seed0
 spec:
   entrypoint: >-
-    python -m mtd.launch --strategy ac --config paper --steps 200000 --seed 0
+    python -m mtd.launch --strategy ac --config paper --set run.device=cuda --steps 200000 --seed 0
     --logdir /mnt/runs/ac-seed0 --no-progress
   submissionMode: K8sJobMode
   shutdownAfterJobFinishes: true

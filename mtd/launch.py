@@ -196,6 +196,14 @@ def _connect(address: str | None, cfg) -> bool:
             raise UsageError(f"could not connect to the Ray cluster at {address!r}: "
                              f"{' '.join(str(exc).split())[:300]}") from None
         return False
+    if cfg.run.device == "cuda" or cfg.run.precision == "fp16":
+        import torch
+
+        if not torch.cuda.is_available():
+            what = "run.device is cuda" if cfg.run.device == "cuda" else "run.precision is fp16"
+            raise UsageError(f"{what}, but this machine has no CUDA GPU for the embedded Ray; "
+                             "use run.device=auto or cpu (precision auto, bf16 or fp32), or "
+                             "--address a cluster with GPU nodes")
     need = cfg.run.num_env_actors + cfg.run.learner_cpus
     ray.init(address="local", num_cpus=max(need, os.cpu_count() or 1), include_dashboard=False,
              log_to_driver=False)
@@ -218,13 +226,48 @@ def _check_checkpoint(plan: dict, spec: dict) -> None:
         raise UsageError(f"--resume: {exc}") from None
 
 
+LOCK = "launch.lock"
+
+
+def _lock_run_dir(plan: dict):
+    """Holds ``run_dir/launch.lock`` (an flock) for the process's life, so that two launches
+    (two sweeps on one logdir, a --resume while the run still goes) never write one run
+    directory; returns the open lock file. Raises :class:`UsageError` when another holds it."""
+    import fcntl
+
+    from mtd.atomic import make_dirs
+
+    run_dir = make_dirs(plan["run_dir"])
+    f = open(run_dir / LOCK, "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.seek(0)
+        holder = f.read().strip() or "another process"
+        f.close()
+        raise UsageError(f"{str(run_dir)!r} is in use by another mtd.launch ({holder}); wait "
+                         "for it to end or stop it first") from None
+    if not plan["resume"] and runlog.is_run_dir(run_dir):  # made since prepare looked
+        f.close()
+        raise UsageError(f"--logdir {str(run_dir)!r} already holds a run; continue it with "
+                         f"--resume {run_dir} or pick another directory")
+    f.seek(0)
+    f.truncate()
+    f.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
+    f.flush()
+    return f
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         plan = prepare(args)
         from mtd.loop import env_spec
 
-        spec = env_spec(plan["cfg"])
+        try:
+            spec = env_spec(plan["cfg"])  # builds an env: its own checks (size for the room)
+        except ValueError as exc:
+            raise UsageError(f"the config's env: {exc}") from None
         if plan["resume"]:
             _check_checkpoint(plan, spec)
         embedded = _connect(plan["address"], plan["cfg"])
@@ -236,6 +279,11 @@ def main(argv: list[str] | None = None) -> int:
     from mtd.runtime.driver import RunError, run_training
 
     try:
+        try:
+            lock = _lock_run_dir(plan)
+        except UsageError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
         where = "embedded local Ray" if embedded else f"Ray cluster {plan['address']}"
         print(f"run {plan['run_dir']}: strategy {plan['strategy']}, config "
               f"{plan['config_name']}, {plan['steps']} env steps, seed {plan['seed']}, {where}")
@@ -247,6 +295,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_FAILED
     finally:
         ray.shutdown()
+    lock.close()
     _print_summary(summary, spec["task_names"])
     return 0
 

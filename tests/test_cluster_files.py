@@ -228,3 +228,31 @@ def test_rayjob_images_and_volumes():
     pinned = re.search(r'"ray\[default\]==(\d+\.\d+\.\d+)"',
                        (ROOT / "pyproject.toml").read_text())
     assert pinned and pinned.group(1) == base  # jobs are submitted from the project's Ray
+
+
+def test_gpu_runs_ask_for_a_gpu_before_a_gpu_node_is_up():
+    """On the launcher cluster no gpu_worker is up after `ray up` (min_workers 0): the learner
+    must ask for a GPU itself (run.device=cuda) for the autoscaler to start one, and every
+    paper-size command in cluster/ and the README says so (with device auto it took the CPU
+    of the head-only cluster and trained there)."""
+    from mtd.runtime.driver import learner_options
+
+    head_only = {"CPU": 0.0}  # what cluster_resources() shows right after `ray up`
+    cuda = load_config("paper", ["run.device=cuda"]).run
+    auto = load_config("paper").run
+    assert learner_options(cuda, head_only)["num_gpus"] == 1
+    assert learner_options(auto, head_only)["num_gpus"] == 0  # why cuda must be asked for
+    assert learner_options(auto, {"CPU": 8.0, "GPU": 1.0, "learner": 1.0}) == {
+        "num_cpus": auto.learner_cpus, "num_gpus": 1, "max_restarts": -1,
+        "max_task_retries": -1, "resources": {"learner": 1}}
+    assert load("ray-cluster.yaml")["available_node_types"]["gpu_worker"]["min_workers"] == 0
+    texts = [(CLUSTER / n).read_text() for n in ("README.md", "ray-cluster.yaml", "rayjob.yaml")]
+    texts.append((ROOT / "README.md").read_text())
+    commands = [c for text in texts for c in re.split(r"\n\s*\n", text)
+                if re.search(r"mtd\.(launch|sweep) .*(--config paper|--strategies)", c, re.S)
+                and "/mnt/runs" in c]
+    assert len(commands) >= 4
+    for command in commands:
+        for line in re.findall(r"python -m mtd\.(?:launch|sweep)(?:[^\n]*\\\n)*[^\n]*", command):
+            assert "run.device=cuda" in line, line
+    assert "run.device=cuda" in " ".join(entrypoint_args())

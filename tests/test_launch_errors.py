@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import pytest
+import torch
 
 from mtd import launch, runlog
 
@@ -37,7 +38,13 @@ CASES = [
     (["--strategy", "cpa", "--address", "nonsense"], "is not host:port"),
     (["--strategy", "cpa", "--seed", "-1"], r"--seed must be an integer in \[0, 2\*\*32\)"),
     (["--strategy", "cpa", "--seed", str(2**32)], r"--seed must be an integer in \[0, 2\*\*32\)"),
+    (["--strategy", "cpa", "--set", "behavior.horizon=1"], "'behavior.horizon' must be >= 2"),
+    (["--strategy", "cpa", "--config", "tiny", "--set", "env.size=[8,8]"],
+     "the config's env: size .* is too small for a 3-cell room"),
 ]
+if not torch.cuda.is_available():  # the embedded Ray of a GPU-less machine cannot host it
+    CASES.append((["--strategy", "cpa", "--config", "test", "--set", "run.device=cuda"],
+                  "run.device is cuda, but this machine has no CUDA GPU"))
 
 
 @pytest.mark.parametrize("argv,match", CASES)
@@ -187,3 +194,30 @@ def test_resume_checks_the_checkpoint_before_anything_starts(clean_env, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "is corrupt or truncated" in err, err
     assert not ray.is_initialized()
+
+
+def test_a_run_dir_in_use_by_another_launch_is_refused(clean_env, capsys):
+    """Two launches never write one run directory (two sweeps on one logdir, a --resume while
+    the run still goes): the second finds launch.lock held and stops with one line."""
+    run = _test_run(clean_env)
+    plan = launch.prepare(launch.parse_args(["--resume", str(run)]))
+    held = launch._lock_run_dir(plan)
+    try:
+        assert "pid " in (run / launch.LOCK).read_text()
+        other = subprocess.run(
+            [sys.executable, "-c", "import fcntl, sys; f = open(sys.argv[1], 'a+'); "
+             "fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)", str(run / launch.LOCK)],
+            capture_output=True, text=True, timeout=60)
+        assert other.returncode != 0 and "BlockingIOError" in other.stderr  # held, truly
+        with pytest.raises(launch.UsageError, match="is in use by another mtd.launch \\(pid "):
+            launch._lock_run_dir(plan)
+    finally:
+        held.close()
+    launch._lock_run_dir(plan).close()  # free again once the holder is gone
+    new = launch.prepare(launch.parse_args(["--strategy", "cpa", "--config", "test",
+                                            "--logdir", str(clean_env / "new")]))
+    f = launch._lock_run_dir(new)
+    f.close()
+    runlog.write_run_info(clean_env / "new", runlog.make_run_info("cpa", 0, None, "test", 9))
+    with pytest.raises(launch.UsageError, match="already holds a run"):  # made meanwhile
+        launch._lock_run_dir(new)

@@ -248,14 +248,16 @@ def test_cluster_run(cluster, tmp_path):
     assert sorted(summary["env_actor_nodes"]) == sorted(workers)  # one env actor per worker
     assert all(n > 0 for n in summary["replay_episodes_per_shard"])  # every shard got data
     assert all(v > 0 for v in summary["policy_versions"])  # actors ran the learner's policy
-    assert summary["episodes"] == len(lines) > 0
+    # scored up to the budget, as the report and the sweep score (Crafter's cut): the grants
+    # pass the budget by less than a grant unit, and episodes ending there are not counted
+    assert summary["episodes"] == len([l for l in lines if l["env_step"] <= steps]) > 0
     assert summary["replay_per_variation"]["PaFc"] + summary["replay_per_variation"]["PaNc"] > 0
     assert {"overall_score", "assigned_score", "overall_rates"} <= set(summary)
     assert max(line["policy_version"] for line in lines) > 0
     evals = runlog.read_stats(tmp_path / "run" / "eval.jsonl")  # greedy, labelled, apart
     assert evals and all(line["mode"] == "eval" for line in evals)
     assert all(line["policy_version"] >= 100 for line in evals)
-    assert summary["eval"]["episodes"] == len(evals)
+    assert summary["eval"]["episodes"] == len([l for l in evals if l["env_step"] <= steps])
     assert summary["policy_lag_mean"] is not None and summary["policy_lag_mean"] >= 0
     # weights are long-polled: about one call per actor per broadcast, not one per env step
     broadcasts = summary["updates"] // cfg.run.broadcast_every + 2  # + the first and the last

@@ -101,8 +101,17 @@ class Run:
                 pass
 
 
-def cluster_has_gpu() -> bool:
-    return ray.cluster_resources().get("GPU", 0) >= 1
+def learner_options(run, resources: dict) -> dict:
+    """The learner actor's Ray options for ``cfg.run`` on a cluster with ``resources`` now.
+
+    ``run.device`` cuda asks for a GPU even when no GPU node is up yet, so that an
+    autoscaler starts one for the request; auto takes a GPU when the cluster has one now,
+    else the CPU. The ``learner`` custom resource is asked for when the cluster defines it."""
+    gpu = run.device == "cuda" or (run.device == "auto" and resources.get("GPU", 0) >= 1)
+    opts = {"num_cpus": run.learner_cpus, "num_gpus": 1 if gpu else 0, **RESTART}
+    if "learner" in resources:  # a cluster that marks its learner node
+        opts["resources"] = {"learner": 1}
+    return opts
 
 
 def actor_name(run_dir: Path, role: str) -> str:
@@ -123,10 +132,8 @@ def start_actors(cfg: Config, spec: dict, strategy: str, run_dir: Path, seed: in
                   per_shard, str(run_dir / runlog.REPLAY_DIR / f"shard_{i}"), strategy,
                   seed * 100 + i, cfg.replay.prioritize_ends)
               for i in range(r.num_shards)]
-    gpu = r.device != "cpu" and cluster_has_gpu()
-    learner_opts = {"num_cpus": r.learner_cpus, "num_gpus": 1 if gpu else 0, **RESTART}
-    if "learner" in ray.cluster_resources():  # a cluster that marks its learner node
-        learner_opts["resources"] = {"learner": 1}
+    learner_opts = learner_options(r, ray.cluster_resources())
+    gpu = learner_opts["num_gpus"] > 0
     learner = ray.remote(**learner_opts)(Learner).options(**name("learner")).remote(
         cfg_dict, spec, str(run_dir), coordinator, shards, seed, "cuda" if gpu else "cpu")
     env_cls = ray.remote(num_cpus=1, scheduling_strategy="SPREAD", **RESTART)(EnvActor)
@@ -186,6 +193,9 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
         runlog.write_run_info(run_dir, {**info, "config": cfg, "steps": int(steps),
                                         "resumes": resumes})
         segment = len(resumes)
+        # the previous segment's summary no longer describes the run (a report would call it
+        # stopped, with old counts); the run writes a new one when it ends
+        (run_dir / runlog.SUMMARY).unlink(missing_ok=True)
     else:
         make_dirs(run_dir)
         runlog.write_run_info(run_dir, runlog.make_run_info(
@@ -299,7 +309,7 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
         updates=status["updates"], train_ratio_achieved=status["ratio"],
         train_ratio_target=status["target_ratio"],
         finished=finished and not stopped_by_signal and failure is None,
-        wall_time_s=time.time() - t_start, task_names=spec["task_names"],
+        wall_time_s=time.time() - t_start, task_names=spec["task_names"], steps=steps,
         learner_wait_fraction=learner_info.get("wait_fraction"),
         learner_updates_per_s=learner_info.get("updates_per_s"),
         learner_restored=learner_info.get("restored"),

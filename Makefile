@@ -1,8 +1,8 @@
 # The README's two commands: `make demo` (the main job: a short laptop training run with
 # mtd.launch on an embedded Ray) and `make test` (the whole suite).
-# Both create the virtual environment in .venv when it is missing or pyproject.toml changed.
-# torch is installed first from TORCH_SPEC (the CPU wheel on our machines); override it for a
-# CUDA machine, e.g. `make demo TORCH_SPEC=torch`.
+# Both create the virtual environment in .venv when it is missing, pyproject.toml changed or
+# TORCH_SPEC changed. torch is installed first from TORCH_SPEC (the CPU wheel on our
+# machines); override it for a CUDA machine, e.g. `make demo TORCH_SPEC=torch`.
 
 PYTHON ?= python3
 VENV ?= .venv
@@ -10,10 +10,16 @@ TORCH_SPEC ?= torch==2.13.0
 DEMO_STEPS ?= 12000
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+TORCH_STAMP := $(VENV)/.torch-spec
 
-.PHONY: demo random-demo test gpu-wheels clean-venv
+.PHONY: demo random-demo test gpu-wheels clean-venv FORCE
 
-$(STAMP): pyproject.toml
+# Rewritten only when TORCH_SPEC differs from the last install's, so a new spec reinstalls
+# (the stamp alone followed pyproject.toml, and an existing venv kept its torch).
+$(TORCH_STAMP): FORCE
+	@mkdir -p $(VENV); test "$$(cat $@ 2>/dev/null)" = "$(TORCH_SPEC)" || echo "$(TORCH_SPEC)" > $@
+
+$(STAMP): pyproject.toml $(TORCH_STAMP)
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet "$(TORCH_SPEC)"

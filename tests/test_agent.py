@@ -280,10 +280,18 @@ def test_slow_critic_is_copied_exactly_every_n_updates():
     assert agent.updates == 2 * n + 2
 
 
-def test_checkpoint_round_trip_is_bit_exact(tmp_path):
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_checkpoint_round_trip_is_bit_exact(tmp_path, precision):
+    """Also under bf16, whose conv weights are channels_last: their Adam moments must come
+    back in that layout, or fused Adam pairs each weight with another element's moments
+    (before 2026-12-14 the metrics of the next update agreed and its weights did not)."""
     b1, b2 = _batch(seed=1), _batch(seed=2)
     path = tmp_path / "ckpt" / "agent.mtd"
-    a = _agent()
+    a = _agent(f"run.precision={precision}")
+    nhwc = [q for q in a.wm.parameters()
+            if q.dim() == 4 and not q.is_contiguous() and q.is_contiguous(
+                memory_format=torch.channels_last)]
+    assert bool(nhwc) == (precision == "bf16")
     a.train_step(b1)
     a.save(path)
     assert [p.name for p in path.parent.iterdir()] == ["agent.mtd"]  # no temp file left
@@ -291,8 +299,11 @@ def test_checkpoint_round_trip_is_bit_exact(tmp_path):
     ma = a.train_step(b2)
     obs = _obs(np.random.default_rng(0), 16, [True] * 16)
     acts_a, state_a = a.policy(obs, None)
-    other = _agent(seed=7)  # different init and generators, all replaced by load
+    other = _agent(f"run.precision={precision}", seed=7)  # init and generators: replaced
     other.load(path)
+    for opt in other.optimizers.values():
+        for q, st in opt.state.items():
+            assert st["exp_avg"].stride() == q.stride() == st["exp_avg_sq"].stride()
     assert other.updates == 1
     np.random.seed(999)
     mb = other.train_step(b2)
@@ -305,6 +316,37 @@ def test_checkpoint_round_trip_is_bit_exact(tmp_path):
     for oa, ob in zip(a.optimizers.values(), other.optimizers.values()):
         for sa, sb in zip(oa.state.values(), ob.state.values()):
             assert all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_checkpoint_keeps_the_grad_scalers_ints(tmp_path):
+    """fp16 runs (CUDA) keep GradScalers in the checkpoint; growth_interval and the growth
+    tracker stored as floats made the first update() after a resume raise a TypeError. Shown
+    with CPU GradScalers, which run the same update."""
+    def scalers():
+        return {k: torch.amp.GradScaler("cpu", growth_interval=3) for k in ("model", "actor",
+                                                                            "critic")}
+
+    def step(scaler):
+        w = torch.nn.Parameter(torch.ones(3))
+        opt = torch.optim.SGD([w], lr=0.1)
+        scaler.scale((w ** 2).sum()).backward()
+        scaler.step(opt)
+        scaler.update()
+
+    a = _agent()
+    a.scalers = scalers()
+    for scaler in a.scalers.values():
+        step(scaler)
+    a.save(tmp_path / "agent.mtd")
+    other = _agent()
+    other.scalers = scalers()
+    other.load(tmp_path / "agent.mtd")
+    for k, scaler in other.scalers.items():
+        assert scaler.state_dict() == a.scalers[k].state_dict()
+        assert type(scaler.state_dict()["growth_interval"]) is int
+        step(scaler)  # raised TypeError: growth_interval must be int, not float
+        step(a.scalers[k])
+        assert scaler.state_dict() == a.scalers[k].state_dict()
 
 
 @pytest.mark.parametrize("precision,preset", [("fp32", "test"), ("bf16", "laptop")])

@@ -9,7 +9,9 @@ Layout of the encoded dict::
     scaler     {name: {"scale", "growth_tracker"}} (fp16 only)
     rng        {"train", "act", "torch": uint8 arrays, "cuda": [...], "numpy": {...}}
 
-Parameters and optimiser moments are stored as raw float32, so a round trip is bit-exact. The
+Parameters and optimiser moments are stored as raw float32 in logical (contiguous) order and
+loaded back into each parameter's own memory layout (channels_last conv weights included),
+so a round trip is bit-exact at every precision. The
 file is written with :func:`mtd.atomic.atomic_write_bytes` (temporary file beside the target,
 fsync, ``os.replace``, directory fsync): a crash leaves the old checkpoint or the new one,
 never a torn file. The optimiser hyper-parameters come from the config of the loading agent.
@@ -61,6 +63,31 @@ def _encode_optim(opt: torch.optim.Optimizer) -> dict[str, dict[str, np.ndarray]
             for i, s in state.items()}
 
 
+_SCALER_INTS = ("growth_interval", "_growth_tracker")
+
+
+def _scaler_state(state: dict[str, Any]) -> dict[str, Any]:
+    """A GradScaler's state with its ints kept ints: ``growth_interval`` and the growth
+    tracker as floats (as checkpoints before 2026-12-14 stored them) make the first
+    ``update()`` after a load raise a TypeError."""
+    return {k: int(v) if k in _SCALER_INTS else float(v) for k, v in state.items()}
+
+
+def _moments_like_params(opt: torch.optim.Optimizer) -> None:
+    """Gives each loaded moment its parameter's memory layout. ``load_state_dict`` keeps the
+    contiguous layout of the decoded arrays, but the conv weights of a channels_last model
+    are NHWC in memory, and fused Adam walks raw memory: on CPU it paired each weight element
+    with another element's moments (a resumed run trained on scrambled Adam state), on CUDA
+    its layout check refuses the step."""
+    for group in opt.param_groups:
+        for param in group["params"]:
+            state = opt.state.get(param, {})
+            for key, value in state.items():
+                if (torch.is_tensor(value) and value.shape == param.shape
+                        and value.stride() != param.stride()):
+                    state[key] = torch.empty_like(param, dtype=value.dtype).copy_(value)
+
+
 def _numpy_rng() -> dict[str, Any]:
     name, keys, pos, has_gauss, cached = np.random.get_state()
     return {"name": name, "keys": keys, "pos": int(pos), "has_gauss": int(has_gauss),
@@ -86,8 +113,7 @@ def save(agent: "Agent", path) -> None:
     if torch.cuda.is_available() and torch.cuda.is_initialized():
         data["rng"]["cuda"] = [_np(s) for s in torch.cuda.get_rng_state_all()]
     if agent.scalers:
-        data["scaler"] = {k: {kk: float(vv) for kk, vv in s.state_dict().items()}
-                          for k, s in agent.scalers.items()}
+        data["scaler"] = {k: _scaler_state(s.state_dict()) for k, s in agent.scalers.items()}
     atomic_write_bytes(path, records.encode(data))
 
 
@@ -167,9 +193,10 @@ def load(agent: "Agent", path) -> None:
             state[int(i)] = {k: _tensor(v) for k, v in s.items()}
         sd["state"] = state
         opt.load_state_dict(sd)
+        _moments_like_params(opt)
     if agent.scalers and "scaler" in data:
         for k, s in agent.scalers.items():
-            s.load_state_dict(data["scaler"][k])
+            s.load_state_dict(_scaler_state(data["scaler"][k]))
     rng = data["rng"]
     agent.generator.set_state(_tensor(rng["train"]))
     agent.act_generator.set_state(_tensor(rng["act"]))

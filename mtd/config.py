@@ -39,6 +39,7 @@ __all__ = [
     "config_from_dict",
     "config_to_dict",
     "apply_overrides",
+    "resolve_config",
 ]
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
@@ -262,7 +263,7 @@ def apply_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
     return cfg
 
 
-def _resolve(name_or_path: str | Path) -> Path:
+def resolve_config(name_or_path: str | Path) -> Path:
     """A preset's file for a bare preset name (whatever the working directory holds: a
     folder named ``paper`` there must not hide the preset), else the path given."""
     path = Path(name_or_path)
@@ -290,7 +291,7 @@ def load_config(name_or_path: str | Path = "laptop", overrides: Iterable[str] = 
 
 
 def _load_file(name_or_path: str | Path, seen: tuple) -> Config:
-    path = _resolve(name_or_path)
+    path = resolve_config(name_or_path)
     if path.resolve() in seen:
         raise ConfigError(f"config file {str(path)!r} is its own base (a cycle of 'base:')")
     try:

@@ -17,14 +17,17 @@ exits with status 1, after the learner's checkpoint and ``summary.json`` where i
 from __future__ import annotations
 
 import argparse
+import operator
 import os
 import socket
 import sys
 import time
+import warnings
 from pathlib import Path
 
 from mtd import runlog
-from mtd.config import ConfigError, config_from_dict, load_config, apply_overrides
+from mtd.config import (ConfigError, apply_overrides, config_from_dict, load_config,
+                        resolve_config)
 
 EXIT_USAGE = 2
 EXIT_FAILED = 1
@@ -55,7 +58,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key, e.g. --set replay.batch=8 (repeatable)")
     p.add_argument("--steps", type=int, default=None,
-                   help="env-step budget (default 200000, the paper's; a resumed run keeps its)")
+                   help="env-step budget (default 200000, the paper's, whatever the preset; a resumed "
+                   "run keeps its own unless given, and a larger one extends it)")
     p.add_argument("--seed", type=int, default=None,
                    help="seed, 0 <= seed < 2**32 (default 0; a resumed run keeps its own)")
     p.add_argument("--logdir", default=None,
@@ -112,6 +116,30 @@ def _check_resumed_replay(stored, cfg) -> None:
                          f"{old_c} or more")
 
 
+def _same_strategy(given: str, stored: str) -> bool:
+    """Two spellings of one strategy (``CPA`` and ``cpa``, ``PaFc+NaFc`` and ``NaFc+PaFc``)."""
+    from mtd.replay.taxonomy import parse_strategy, strategy_name
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return (strategy_name(parse_strategy(given))
+                    == strategy_name(parse_strategy(stored)))
+    except ValueError:
+        return given == stored
+
+
+def _same_config(given: str, stored: str) -> bool:
+    """A preset name and its file (``paper`` and ``configs/paper.yaml``), or two paths to one
+    file (a stored path that no longer exists must be given as stored)."""
+    if given == stored:
+        return True
+    try:
+        return resolve_config(given).resolve() == resolve_config(stored).resolve()
+    except ConfigError:
+        return False
+
+
 def prepare(args: argparse.Namespace) -> dict:
     """Validates every argument; returns what the run needs. Raises :class:`UsageError`."""
     from mtd.replay import parse_strategy
@@ -127,15 +155,23 @@ def prepare(args: argparse.Namespace) -> dict:
                              f"{runlog.RUN_INFO}); give a directory that mtd.launch created")
         try:
             info = runlog.read_run_info(run_dir)
-            for name in ("state.json", f"{runlog.CHECKPOINT_DIR}/learner.json"):
-                runlog._read_json(run_dir / name)  # the driver reads them once Ray is up
+            state = runlog._read_json(run_dir / "state.json")  # the driver reads them once
+            runlog._read_json(run_dir / runlog.CHECKPOINT_DIR / "learner.json")  # Ray is up
         except runlog.RunDirError as exc:
             raise UsageError(f"--resume {str(run_dir)!r}: {exc}") from None
-        given = {"--strategy": (args.strategy, info["strategy"]),
-                 "--config": (args.config, info["config_name"]),
-                 "--seed": (args.seed, int(info["seed"]))}
-        for flag, (value, stored_value) in given.items():
-            if value is not None and value != stored_value:
+        taken = (state or {}).get("env_steps", 0)
+        if isinstance(taken, bool) or not isinstance(taken, int):
+            raise UsageError(f"--resume {str(run_dir)!r}: state.json's env_steps is "
+                             f"{taken!r}, not a count")
+        if args.steps is not None and args.steps <= taken:
+            raise UsageError(f"--steps {args.steps} is not above the {taken} env steps the "
+                             "resumed run has taken; leave it out to go on to the run's "
+                             "budget, or give a larger one to extend the run")
+        given = {"--strategy": (args.strategy, info["strategy"], _same_strategy),
+                 "--config": (args.config, info["config_name"], _same_config),
+                 "--seed": (args.seed, int(info["seed"]), operator.eq)}
+        for flag, (value, stored_value, same) in given.items():
+            if value is not None and not same(value, stored_value):
                 raise UsageError(f"{flag} {value!r} differs from the resumed run's "
                                  f"{stored_value!r}; leave it out when resuming (change config "
                                  "keys with --set)")
@@ -232,11 +268,14 @@ LOCK = "launch.lock"
 def _lock_run_dir(plan: dict):
     """Holds ``run_dir/launch.lock`` (an flock) for the process's life, so that two launches
     (two sweeps on one logdir, a --resume while the run still goes) never write one run
-    directory; returns the open lock file. Raises :class:`UsageError` when another holds it."""
+    directory; taken before Ray starts. Returns the open lock file. Raises
+    :class:`UsageError` when another holds it."""
     import fcntl
 
     from mtd.atomic import make_dirs
 
+    missing = [d for d in (plan["run_dir"], *plan["run_dir"].parents) if not d.exists()]
+    plan["made_dirs"] = missing  # innermost first: what _unlock removes again
     run_dir = make_dirs(plan["run_dir"])
     f = open(run_dir / LOCK, "a+")
     try:
@@ -258,6 +297,20 @@ def _lock_run_dir(plan: dict):
     return f
 
 
+def _unlock(lock, plan: dict) -> None:
+    """Releases the lock of a launch that stops before its run starts: the lock file goes,
+    and so do the directories this launch made for the run (no run directory is left)."""
+    lock.close()
+    if not plan.get("made_dirs"):
+        return
+    (plan["run_dir"] / LOCK).unlink(missing_ok=True)
+    for d in plan["made_dirs"]:
+        try:
+            d.rmdir()
+        except OSError:
+            return  # something else was written there meanwhile: leave it
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
@@ -270,7 +323,12 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError(f"the config's env: {exc}") from None
         if plan["resume"]:
             _check_checkpoint(plan, spec)
-        embedded = _connect(plan["address"], plan["cfg"])
+        lock = _lock_run_dir(plan)  # before Ray starts, which takes seconds to minutes
+        try:
+            embedded = _connect(plan["address"], plan["cfg"])
+        except BaseException:
+            _unlock(lock, plan)
+            raise
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -279,11 +337,6 @@ def main(argv: list[str] | None = None) -> int:
     from mtd.runtime.driver import RunError, run_training
 
     try:
-        try:
-            lock = _lock_run_dir(plan)
-        except UsageError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return EXIT_USAGE
         where = "embedded local Ray" if embedded else f"Ray cluster {plan['address']}"
         print(f"run {plan['run_dir']}: strategy {plan['strategy']}, config "
               f"{plan['config_name']}, {plan['steps']} env steps, seed {plan['seed']}, {where}")
@@ -295,7 +348,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_FAILED
     finally:
         ray.shutdown()
-    lock.close()
+        lock.close()
     _print_summary(summary, spec["task_names"])
     return 0
 

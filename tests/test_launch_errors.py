@@ -97,6 +97,11 @@ def test_resume_strategy_mismatch_and_existing_logdir(clean_env, capsys):
     args = launch.parse_args(["--resume", str(run), "--config", "test", "--seed", "3",
                               "--strategy", "cpa", "--logdir", str(run)])
     assert launch.prepare(args)["seed"] == 3  # the same values are fine
+    from mtd.config import CONFIG_DIR
+
+    args = launch.parse_args(["--resume", str(run), "--config", str(CONFIG_DIR / "test.yaml"),
+                              "--strategy", "CPA"])
+    assert launch.prepare(args)["strategy"] == "cpa"  # other spellings of the same values
     assert not (clean_env / "other").exists()
     assert launch.main(["--strategy", "cpa", "--logdir", str(run)]) == 2
     assert "already holds a run" in capsys.readouterr().err
@@ -199,6 +204,8 @@ def test_resume_checks_the_checkpoint_before_anything_starts(clean_env, capsys):
 def test_a_run_dir_in_use_by_another_launch_is_refused(clean_env, capsys):
     """Two launches never write one run directory (two sweeps on one logdir, a --resume while
     the run still goes): the second finds launch.lock held and stops with one line."""
+    import ray
+
     run = _test_run(clean_env)
     plan = launch.prepare(launch.parse_args(["--resume", str(run)]))
     held = launch._lock_run_dir(plan)
@@ -211,6 +218,10 @@ def test_a_run_dir_in_use_by_another_launch_is_refused(clean_env, capsys):
         assert other.returncode != 0 and "BlockingIOError" in other.stderr  # held, truly
         with pytest.raises(launch.UsageError, match="is in use by another mtd.launch \\(pid "):
             launch._lock_run_dir(plan)
+        assert launch.main(["--resume", str(run)]) == 2  # refused before Ray starts
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "is in use by another mtd.launch" in err, err
+        assert not ray.is_initialized()
     finally:
         held.close()
     launch._lock_run_dir(plan).close()  # free again once the holder is gone
@@ -221,3 +232,41 @@ def test_a_run_dir_in_use_by_another_launch_is_refused(clean_env, capsys):
     runlog.write_run_info(clean_env / "new", runlog.make_run_info("cpa", 0, None, "test", 9))
     with pytest.raises(launch.UsageError, match="already holds a run"):  # made meanwhile
         launch._lock_run_dir(new)
+
+
+def test_a_launch_refused_once_it_holds_the_lock_leaves_no_directory(clean_env, capsys,
+                                                                     monkeypatch):
+    """The lock is taken before Ray starts; an error there (no cluster, no GPU) removes the
+    directories the launch made for the run, parents included, and keeps what existed."""
+    def refuse(address, cfg):
+        assert len(list(clean_env.rglob(launch.LOCK))) == 1  # held while Ray would start
+        raise launch.UsageError("could not connect")
+
+    monkeypatch.setattr(launch, "_connect", refuse)
+    assert launch.main(["--strategy", "cpa", "--config", "test"]) == 2
+    assert "could not connect" in capsys.readouterr().err
+    assert not (clean_env / "runs").exists()
+    kept = clean_env / "kept"
+    (kept / "old").mkdir(parents=True)
+    assert launch.main(["--strategy", "cpa", "--config", "test",
+                        "--logdir", str(kept / "a" / "b")]) == 2
+    assert sorted(p.name for p in kept.iterdir()) == ["old"]
+
+
+def test_a_run_that_fails_once_started_prints_one_line_and_exits_1(clean_env, capsys,
+                                                                   monkeypatch):
+    """The driver's RunError (an actor's error, tested in test_runtime.py) becomes one
+    ``error:`` line and exit status 1, apart from bad input's 2; the lock is let go."""
+    from mtd.runtime import driver
+
+    def fail(*args, **kwargs):
+        raise driver.RunError("env actor 0 failed: OSError: disk full (continue with --resume)")
+
+    monkeypatch.setattr(launch, "_connect", lambda address, cfg: True)
+    monkeypatch.setattr(driver, "run_training", fail)
+    run = clean_env / "run"
+    assert launch.main(["--strategy", "cpa", "--config", "test", "--logdir", str(run)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.splitlines() == ["error: env actor 0 failed: OSError: disk full (continue with "
+                                "--resume)"], err
+    launch._lock_run_dir({"run_dir": run, "resume": True}).close()  # the failed launch let go

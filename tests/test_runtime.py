@@ -254,6 +254,28 @@ def test_cluster_run(cluster, tmp_path):
     assert summary["replay_per_variation"]["PaFc"] + summary["replay_per_variation"]["PaNc"] > 0
     assert {"overall_score", "assigned_score", "overall_rates"} <= set(summary)
     assert max(line["policy_version"] for line in lines) > 0
+    # the TensorBoard tags docs/results.md lists, driver's against env steps, learner's apart
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    def tags(folder):
+        acc = EventAccumulator(str(folder), size_guidance={"scalars": 0})
+        acc.Reload()
+        return set(acc.Tags()["scalars"])
+
+    driver_tags, learner_tags = tags(tmp_path / "run" / "tb"), tags(tmp_path / "run" / "tb" /
+                                                                    "learner")
+    names = env_spec(cfg)["task_names"]
+    assert {f"{kind}/{name}" for kind in ("success_rolling", "success_cumulative",
+                                          "assigned_rolling") for name in names} <= driver_tags
+    assert {"score/overall_rolling", "score/assigned_rolling", "score/overall_cumulative",
+            "score/assigned_cumulative", "episode/length", "episode/return", "episodes",
+            "run/fps", "run/updates", "run/train_ratio_achieved", "run/train_ratio_target",
+            "run/policy_lag_episodes", "replay/steps", "replay/episodes",
+            "learner/wait_fraction", "learner/updates_per_s"} <= driver_tags, driver_tags
+    assert any(t.startswith("replay/samples_") for t in driver_tags)
+    assert any(t.startswith("eval_greedy/") for t in driver_tags)
+    assert {"train/model_loss", "learner/updates_per_s"} <= learner_tags, learner_tags
+    assert len([t for t in learner_tags if t.startswith("train/")]) >= 10
     evals = runlog.read_stats(tmp_path / "run" / "eval.jsonl")  # greedy, labelled, apart
     assert evals and all(line["mode"] == "eval" for line in evals)
     assert all(line["policy_version"] >= 100 for line in evals)
@@ -354,6 +376,30 @@ def test_an_env_actor_error_stops_the_run_and_says_why(cluster, tmp_path):
     assert (run_dir / "checkpoints" / "latest.ckpt").is_file()
 
 
+def test_a_learner_error_stops_the_run_with_a_summary(cluster, tmp_path):
+    """A learner whose run() fails (its checkpoint directory replaced by a file, so the next
+    periodic checkpoint cannot be written) stops the env actors and the run: summary.json
+    names the error and a RunError says the periodic checkpoint is what stays."""
+    import shutil
+
+    from mtd.runtime.driver import RunError
+
+    cfg = tiny_cfg("run.checkpoint_every=10")
+    run_dir = tmp_path / "run"
+    thread, out = _run_in_thread(cfg, 100_000, run_dir)
+    _wait(run_dir, lambda s: s["updates"] >= 5)
+    shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)
+    (run_dir / "checkpoints").write_text("not a directory")
+    thread.join(timeout=600)
+    assert not thread.is_alive()
+    error = out.get("error")
+    assert isinstance(error, RunError), error
+    assert str(error).startswith("the learner failed: ") and "periodic checkpoint" in str(error)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert not summary["finished"] and summary["error"].startswith("the learner failed: ")
+    assert summary["env_steps"] < 100_000 and summary["learner_updates_per_s"] is None
+
+
 def test_resume_after_sigterm(tmp_path):
     """SIGTERM stops a run with a final checkpoint; --resume continues it to the budget with
     its counters, replay and weights."""
@@ -413,3 +459,18 @@ def test_resume_after_sigterm(tmp_path):
     assert final["learner_restored"] is True
     assert final["episodes"] > first["episodes"]
     assert final["replay_episodes"] >= min(episodes_on_disk, 1)
+    # --steps extends a finished run: run.json records the new budget and the run goes on
+    # to it with its weights and replay; a budget it has already passed is refused
+    refused = subprocess.run([sys.executable, "-m", "mtd.launch", "--resume", str(run_dir),
+                              "--steps", str(final["env_steps"])], env=env, cwd=REPO,
+                             capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "is not above the" in refused.stderr, refused.stderr
+    more = subprocess.run([sys.executable, "-m", "mtd.launch", "--resume", str(run_dir),
+                           "--steps", "4000", "--no-progress"], env=env, cwd=REPO,
+                          capture_output=True, text=True, timeout=600)
+    assert more.returncode == 0, more.stdout + more.stderr
+    extended = json.loads((run_dir / "summary.json").read_text())
+    assert extended["finished"] and extended["env_steps"] >= 4000
+    assert extended["updates"] == expected_updates(cfg, extended["env_steps"])
+    assert runlog.read_run_info(run_dir)["steps"] == 4000
+    assert len(runlog.read_run_info(run_dir)["resumes"]) == 2

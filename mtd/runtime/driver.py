@@ -39,8 +39,9 @@ RESTART = {"max_restarts": -1, "max_task_retries": -1}
 
 class RunError(RuntimeError):
     """A run that cannot go on (an actor's task failed with an error, not a death that Ray
-    restarts): the message names the actor and the error. The learner's final checkpoint and
-    ``summary.json`` are written first where the learner is still alive."""
+    restarts): the message names the actor and the error. ``summary.json`` (``error`` set) is
+    written first, and the learner's final checkpoint too unless the learner is what failed
+    (then its last periodic one stays)."""
 
 
 def _first_line(exc: BaseException) -> str:
@@ -207,7 +208,7 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
     env_refs = [a.run.remote() for a in run.env_actors]
     env_of = {ref: i for i, ref in enumerate(env_refs)}
     watching = list(env_refs)  # env actors' tasks not yet finished
-    failure = None
+    failure, learner_failed = None, False
     if run.evaluator is not None:
         run.evaluator.run.remote()
     tracker = runlog.EpisodeTracker(spec["task_names"])
@@ -285,8 +286,11 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
                     break
             try:
                 learner_info = ray.get(learner_ref)
-            except Exception as exc:
-                raise RunError(f"the learner failed: {_first_line(exc)}") from exc
+            except Exception as exc:  # an error in its run(), not a death (Ray restarts those)
+                learner_info, learner_failed = {}, True
+                failure = failure or f"the learner failed: {_first_line(exc)}"
+                log(f"\nstopping: {failure}")
+                ray.get(run.coordinator.stop.remote())  # the env actors wait on it otherwise
             actor_infos = []
             for ref in env_refs:
                 try:
@@ -325,8 +329,11 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
         weights_long_polls=status["weights_long_polls"],
         stopped_by_signal=stopped_by_signal, error=failure)
     if failure is not None:
-        raise RunError(f"{failure} (the learner's checkpoint and summary.json were written; "
-                       f"fix the cause and continue with --resume {run_dir})")
+        saved = ("its last periodic checkpoint (run.checkpoint_every) and summary.json were "
+                 "kept" if learner_failed else "the learner's checkpoint and summary.json were "
+                 "written")
+        raise RunError(f"{failure} ({saved}; fix the cause and continue with --resume "
+                       f"{run_dir})")
     return summary
 
 

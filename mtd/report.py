@@ -90,18 +90,30 @@ def load_run(path: str | Path, steps: int | None = None) -> RunData:
                    score(evals), covered)
 
 
-def expand_paths(paths: Sequence[str | Path]) -> list[Path]:
-    """Run directories named by ``paths``: each is a run directory or a folder of them."""
+def expand_paths(paths: Sequence[str | Path], skipped: list | None = None) -> list[Path]:
+    """Run directories named by ``paths``: each is a run directory or a folder of them.
+
+    A path that does not exist is an error (a typo). One that exists but is neither (a stray
+    file or folder that ``runs/*`` picks up) is an error when it is all that was given, else
+    it is appended to ``skipped`` (when given; :func:`main` prints them) and left out."""
     out: list[Path] = []
+    strays: list[Path] = []
     for p in map(Path, paths):
         if runlog.is_run_dir(p):
             out.append(p)
             continue
+        if not p.exists():
+            raise runlog.RunDirError(f"{p} does not exist (give run directories or folders "
+                                     "of them)")
         children = sorted(c for c in p.iterdir() if runlog.is_run_dir(c)) if p.is_dir() else []
         if not children:
-            raise runlog.RunDirError(f"{p} is not a run directory (no {runlog.RUN_INFO}) and "
-                                     "holds none")
+            strays.append(p)
         out.extend(children)
+    if strays and (not out or skipped is None):
+        raise runlog.RunDirError(f"{strays[0]} is not a run directory (no {runlog.RUN_INFO}) "
+                                 "and holds none")
+    if skipped is not None:
+        skipped.extend(strays)
     seen, unique = set(), []
     for p in out:
         key = p.resolve()
@@ -424,12 +436,14 @@ def _labels(runs: Sequence[RunData]) -> None:
 
 
 def build_report(paths: Sequence[str | Path], steps: int | None = None,
-                 failed: Mapping[str | Path, str] | None = None) -> tuple[list, dict, dict]:
+                 failed: Mapping[str | Path, str] | None = None,
+                 skipped: list | None = None) -> tuple[list, dict, dict]:
     """Loads and scores the runs: (runs, training aggregate, evaluation aggregate).
-    ``failed`` maps run directories to why they failed (what :mod:`mtd.sweep` saw)."""
+    ``failed`` maps run directories to why they failed (what :mod:`mtd.sweep` saw);
+    ``skipped`` is as :func:`expand_paths`'s."""
     if steps is not None and steps <= 0:
         raise ValueError(f"--steps must be positive, got {steps}")
-    runs = [load_run(p, steps) for p in expand_paths(paths)]
+    runs = [load_run(p, steps) for p in expand_paths(paths, skipped)]
     why = {Path(p).resolve(): str(text) for p, text in (failed or {}).items()}
     for r in runs:
         r.failure = why.get(r.path.resolve(), "")
@@ -443,11 +457,12 @@ def build_report(paths: Sequence[str | Path], steps: int | None = None,
 
 def write_report(paths: Sequence[str | Path], out: str | Path, steps: int | None = None,
                  window: int = 100, curves: str = "all",
-                 failed: Mapping[str | Path, str] | None = None) -> dict:
+                 failed: Mapping[str | Path, str] | None = None,
+                 skipped: list | None = None) -> dict:
     """Writes report.md, report.json and the PNGs to ``out``; returns report.json's dict."""
     if curves not in ("all", "first", "none"):
         raise ValueError(f"curves must be all, first or none; got {curves!r}")
-    runs, agg, eval_agg = build_report(paths, steps, failed)
+    runs, agg, eval_agg = build_report(paths, steps, failed, skipped)
     task_names = list(runs[0].info["task_names"])
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -504,11 +519,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.window < 1:
         print(f"error: --window must be at least 1, got {args.window}", file=sys.stderr)
         return 2
+    skipped: list[Path] = []
     try:
-        data = write_report(args.runs, args.out, args.steps, args.window, args.curves)
+        data = write_report(args.runs, args.out, args.steps, args.window, args.curves,
+                            skipped=skipped)
     except (runlog.RunDirError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    for p in skipped:
+        print(f"warning: skipped {p}: not a run directory (no {runlog.RUN_INFO}) and holds "
+              "none", file=sys.stderr)
     print(f"report: {Path(args.out) / 'report.md'} ({len(data['runs'])} runs, "
           f"{len(data['strategies'])} strategies with episodes)")
     for name, s in sorted(data["strategies"].items(),

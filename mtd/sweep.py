@@ -250,6 +250,10 @@ def run_sweep(strategies: Sequence[str] | str, seeds: int | Sequence[int], steps
     seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
     if not seed_list or (isinstance(seeds, int) and seeds < 1):
         raise SweepError(f"--seeds must be at least 1, got {seeds}")
+    bad = [s for s in seed_list if not 0 <= s < 2**32]
+    if bad:  # as mtd.launch's --seed: every run would exit 2
+        raise SweepError(f"seeds must be in [0, 2**32) (--first-seed and --seeds), got "
+                         f"{bad[0]}")
     if steps <= 0:
         raise SweepError(f"--steps must be positive, got {steps}")
     if parallel is not None and parallel < 1:

@@ -229,10 +229,22 @@ def test_cli_writes_the_report_and_refuses_non_run_dirs(sweep, tmp_path):
     for bad in (tmp_path / "empty", tmp_path / "missing"):
         proc = run_cli(bad, "--out", tmp_path / "x")
         assert proc.returncode == 2
-        assert proc.stderr.count("\n") == 1 and "not a run directory" in proc.stderr
+        assert proc.stderr.count("\n") == 1, proc.stderr
+        assert "not a run directory" in proc.stderr or "does not exist" in proc.stderr
         assert not (tmp_path / "x").exists()
     proc = run_cli(root, "--out", tmp_path / "x", "--steps", "0")
     assert proc.returncode == 2 and "--steps must be positive" in proc.stderr
+    # runs/* also picks up strays (a lock file, an empty folder): skipped with a warning
+    # beside real runs; a path that does not exist is still refused (a typo)
+    (tmp_path / "stray.txt").write_text("")
+    proc = run_cli(root / "nr-seed0", tmp_path / "empty", tmp_path / "stray.txt",
+                   "--out", tmp_path / "y", "--curves", "none")
+    assert proc.returncode == 0, proc.stderr
+    assert "1 runs" in proc.stdout
+    assert proc.stderr.count("warning: skipped ") == 2, proc.stderr
+    proc = run_cli(root / "nr-seed0", tmp_path / "missing", "--out", tmp_path / "z")
+    assert proc.returncode == 2 and "missing does not exist" in proc.stderr
+    assert not (tmp_path / "z").exists()
 
 
 def test_runs_with_different_task_sets_are_refused(tmp_path):

@@ -38,6 +38,7 @@ test: $(STAMP)
 # Wheels of the packages a GPU machine with PyTorch but no network lacks (the lent device
 # machines: Python 3.12, see cluster/gpu-check.sh), at the versions of this venv; all are
 # pure Python, ~1 MB together.
+# what the GPU machines' image lacks (crafter's imageio and pillow are there: device KINDS.md)
 GPU_WHEELS := gymnasium farama-notifications crafter opensimplex ruamel.yaml
 gpu-wheels: $(STAMP)
 	rm -rf .whl && mkdir -p .whl

@@ -52,8 +52,10 @@ def print_table(result: dict, names=TASKS, file=sys.stdout) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m mtd.demo", description=__doc__)
-    parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--episodes", type=int, default=20,
+                        help="random-policy episodes to play (default 20)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the first episode's world and of the actions (default 0)")
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes must be at least 1, got {args.episodes}")

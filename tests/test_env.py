@@ -329,3 +329,20 @@ def test_multitask_crafter_uses_the_compiled_generator_and_can_opt_out():
     obs_f, _ = fast.reset()
     assert np.array_equal(obs_s["image"], obs_f["image"])
     assert np.array_equal(slow._env._world._mat_map, fast._env._world._mat_map)
+
+
+def test_random_demo_plays_scores_and_repeats(capsys):
+    """``python -m mtd.demo`` (``make random-demo``): the random policy's episodes, their
+    per-task table and scores; the same seed plays the same episodes."""
+    from mtd import demo
+
+    assert demo.main(["--episodes", "2", "--seed", "3"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("random policy: 2 episodes, ")
+    assert "Overall score" in out and "over 2 episodes" in out and "collect_wood" in out
+    a, b = demo.run_random(2, 3), demo.run_random(2, 3)
+    assert [s["length"] for s in a] == [s["length"] for s in b]
+    assert all(np.array_equal(x["completed"], y["completed"]) for x, y in zip(a, b))
+    with pytest.raises(SystemExit) as exc:
+        demo.main(["--episodes", "0"])
+    assert exc.value.code == 2 and "--episodes must be at least 1" in capsys.readouterr().err

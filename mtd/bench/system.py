@@ -9,7 +9,7 @@ Prints, each in the same run as its baseline:
 2. **Acting speed per env actor core**: env steps/s of one env actor's loop (its envs batched
    through one policy call per step, one torch thread) at the laptop and paper model sizes,
    with the env-only speed of the same loop beside it (target at paper size: >= 400 steps/s).
-3. **A short real run** (``--config``, default ``test``): learner updates/s, the fraction of
+3. **A short real run** (``--run-config``, default ``test``): learner updates/s, the fraction of
    its time the learner waited on data after prefill, the achieved train ratio against the
    target, and the mean policy lag of the data it trained on.
 """

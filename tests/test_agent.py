@@ -2,6 +2,7 @@
 checkpoints, acting and weight broadcast. Small models (configs/test.yaml), mostly 32x32."""
 
 import os
+import re
 
 import numpy as np
 import pytest
@@ -652,9 +653,38 @@ def test_learner_benchmark_runs(capsys):
     for mode in ("fp32 eager", "fast path"):
         assert re.search(rf"^  {mode}\s+median\s+\d+\.\d+ s  min\s+\d+\.\d+ s", out, re.M), mode
     assert re.search(r"speed-up of the fast path: \d+\.\d+x \(medians\)", out)
-    assert "loss agreement" in out
+    assert "loss agreement: 7 of 7 losses agree" in out
     assert "gradient agreement" in out and "LayerNorm weights and biases" in out
     assert "machine:" in out
+
+
+def test_learner_benchmark_judges_the_fast_paths_losses(capsys, monkeypatch):
+    """The bench's agreement check runs the timed code (a first train_step of each path from
+    the same weights) on a real bf16 fast path, and fails, exit 1, when the fast path computes
+    another loss: here its reward head's output layer scaled by 1.5 (a broken kernel would
+    look alike), which moves the reward loss far beyond bf16 rounding."""
+    from mtd.bench import learner
+
+    argv = ["--config", "test", "--set", "run.precision=bf16", "--repeats", "1", "--warmup",
+            "0", "--threads", "0", "--tasks", "3", "--actions", "4", "--nudges", "2"]
+    assert learner.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "precision bf16 -> bf16" in out and "loss agreement: 7 of 7 losses agree" in out
+    real = learner._agent
+
+    def broken(cfg, precision, args):
+        agent = real(cfg, precision, args)
+        if precision != "fp32":
+            with torch.no_grad():
+                agent.wm.reward.out.weight.mul_(1.5)
+                agent.wm.reward.out.bias.add_(0.5)
+        return agent
+
+    monkeypatch.setattr(learner, "_agent", broken)
+    assert learner.main(argv) == 1
+    out = capsys.readouterr().out
+    assert re.search(r"^  reward_loss .* DIFFERS$", out, re.M), out
+    assert "losses agree; differ: reward_loss" in out
 
 
 def test_learner_benchmark_compile_ab(capsys, monkeypatch):

@@ -31,7 +31,7 @@ def test_gpu_check_script_runs_every_step_on_cpu(tmp_path):
     learner = (tmp_path / "learner.txt").read_text()
     assert learner.startswith("== learner (limit 150 s): ")  # the default 390 s budget
     assert "fp32 eager" in learner and "fast path" in learner and "speed-up" in learner
-    assert "phases of one fast-path update" in (tmp_path / "profile.txt").read_text()
+    assert "phases of one fast-path (" in (tmp_path / "profile.txt").read_text()
     figures = json.loads((tmp_path / "training.json").read_text())
     assert figures["device"] == "cpu" and figures["env"] == "tiny"
     assert figures["updates"] == 12 and figures["prefill_steps"] == 100

@@ -2,12 +2,30 @@
 
 Times :meth:`mtd.model.Agent.train_step` (world model + imagination + actor + critic) on one
 synthetic batch of the config's size (``replay.batch`` x ``replay.length``, K 22 tasks, 17
-actions, 64x64 images) for plain float32 eager and for the fast path (``run.precision`` of
+actions, 64x64 images) for our float32 path ("fp32 eager": the same code at
+``run.precision=fp32``, so the observe-loop, image and window kernels apply; the bf16-only
+LayerNorm + ELU and imagination kernels do not) and for the fast path (``run.precision`` of
 the config, ``auto`` by default) in the same process, interleaving the two so that both see
-the same load; before that, the agreement of the two on the same weights: the world-model
-loss terms on the same batch and noise, and the gradients of the encoder's and decoder's
-parameters on the same inputs and output gradients (LayerNorm parameters apart: their
-gradients are what PyTorch's bf16 LayerNorm gets wrong, see :mod:`mtd.model.fused`).
+the same load.
+
+Before that, the agreement of the two from the same initial weights:
+
+* **the first full update** (``train_step``, the timed code: fused observe loop, backward,
+  imagination, actor and critic) on the same batch and noise: every metric it returns, beside
+  the spread of float32 itself when its weights are nudged by up to half a bf16 rounding step
+  (``--nudges`` agents, each weight times 1 + u, |u| <= 2**-9). The world model's loss terms
+  and the critic's loss are judged (``JUDGED``): a loss agrees when the fast path is within twice that spread of float32 or within 5 % of it,
+  whichever is wider (the nudge models the rounding of weights, not of every activation and
+  backward product, which through the 50-step observe loop moved the laptop preset's reward
+  loss by 7 % in a fast path its unit tests pass); the bench prints the verdict and exits 1
+  when a loss does not agree. Gradient norms, entropies and imagination statistics are
+  printed, not judged. This catches a fast path that computes another loss, not a small
+  kernel error: the kernels' exactness is what their unit tests check (``tests/test_*kernels*``,
+  ``tests/test_observe_loop.py``, ``tests/test_fused.py``, against reference code);
+* the gradients of the encoder's and decoder's parameters on the same inputs and output
+  gradients (LayerNorm parameters apart: their gradients are what PyTorch's bf16 LayerNorm
+  gets wrong, see :mod:`mtd.model.fused`).
+
 ``--profile`` adds a torch.profiler table of the fast path's update.
 """
 
@@ -24,7 +42,14 @@ from mtd.bench.common import machine
 from mtd.config import apply_overrides, load_config
 from mtd.numba_target import FLAG
 
-TERMS = ("image_loss", "reward_loss", "cont_loss", "task_loss", "kl_loss", "model_loss")
+NUDGE = 2.0 ** -9  # half of bf16's relative rounding step (8 significand bits)
+TOLERANCE = 2.0  # a loss may differ from fp32 by this many times fp32's nudged spread,
+RTOL = 0.05  # or by this fraction of it, whichever is wider
+# the judged losses: the world model's terms and the critic's regression loss; the actor's
+# REINFORCE surrogate is printed, not judged: it is sign-indefinite, near zero, and follows
+# the imagined actions sampled from slightly different probabilities
+JUDGED = ("image_loss", "reward_loss", "cont_loss", "task_loss", "kl_loss", "model_loss",
+          "critic_loss")
 
 
 def _numba_vectors() -> str:
@@ -59,6 +84,49 @@ def _time(agents: dict, batch, repeats: dict, warmup: int) -> dict[str, list[flo
             if r < repeats[name]:
                 times[name].append(_step_time(agent, batch))
     return times
+
+
+def _nudge(agent, seed: int) -> None:
+    """Multiplies every weight by 1 + u, u uniform in [-NUDGE, NUDGE]: a perturbation the size
+    of rounding the weights to bf16."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for module in (agent.wm, agent.actor, agent.critic, agent.slow_critic):
+            for param in module.parameters():
+                u = (torch.rand(param.shape, generator=gen) * 2 - 1) * NUDGE
+                param.mul_(1 + u.to(param.device))
+
+
+def _update_agreement(base, fast, batch, cfg, args) -> tuple[list[str], bool]:
+    """Metrics of the first update of ``base`` (fp32) and ``fast`` from the same weights,
+    against the spread of ``args.nudges`` nudged fp32 agents' first updates (see the module
+    docstring); returns the printed lines and whether every metric agrees."""
+    ref, got = base.train_step(batch), fast.train_step(batch)
+    spread = {k: 0.0 for k in ref}
+    for seed in range(1, args.nudges + 1):
+        other = _agent(cfg, "fp32", args)
+        _nudge(other, seed)
+        for k, v in other.train_step(batch).items():
+            spread[k] = max(spread[k], abs(v - ref[k]))
+        del other
+    lines = [f"agreement of the first full update (train_step) from the same weights, batch "
+             f"and noise: fp32 vs fast (rel), fp32's own spread over {args.nudges} agents whose "
+             f"weights are nudged by up to 2**-9, half a bf16 step (spread); a loss agrees when "
+             f"|fast - fp32| <= max({TOLERANCE:g} x spread, {RTOL:g} |fp32|):"]
+    losses = [k for k in JUDGED if k in ref]
+    bad = []
+    for k in losses + [k for k in sorted(ref) if k not in losses]:
+        diff, scale = abs(got[k] - ref[k]), max(abs(ref[k]), 1e-8)
+        verdict = ""
+        if k in losses:
+            ok = diff <= max(TOLERANCE * spread[k], RTOL * scale)
+            bad += [] if ok else [k]
+            verdict = "  ok" if ok else "  DIFFERS"
+        lines.append(f"  {k:17s} fp32 {ref[k]:12.5f}  fast {got[k]:12.5f}  rel {diff / scale:.2e}"
+                     f"  spread {spread[k] / scale:.2e}{verdict}")
+    lines.append(f"loss agreement: {len(losses) - len(bad)} of {len(losses)} losses agree"
+                 + (f"; differ: {', '.join(bad)}" if bad else ""))
+    return lines, not bad
 
 
 def _module_grads(agent, batch) -> dict[str, torch.Tensor]:
@@ -115,7 +183,8 @@ def _profile(agent, batch, rows: int) -> str:
         agent.train_step(batch)
     cuda = agent.device.type == "cuda"
     key = "self_cuda_time_total" if cuda else "self_cpu_time_total"
-    lines = ["phases of one fast-path update (wall time inside each, ms):"]
+    what = f"fast-path ({agent.precision.name})"
+    lines = [f"phases of one {what} update (wall time inside each, ms):"]
     for e in prof.key_averages():
         if e.key.startswith("mtd/"):
             total = (e.device_time_total if cuda else e.cpu_time_total) / 1e3
@@ -124,7 +193,7 @@ def _profile(agent, batch, rows: int) -> str:
         events = sorted(prof.key_averages(group_by_input_shape=group),
                         key=lambda e: getattr(e, key), reverse=True)
         total = sum(getattr(e, key) for e in events) / 1e3
-        lines.append(f"profile of one fast-path update, {title} (self time, total {total:.0f} ms):")
+        lines.append(f"profile of one {what} update, {title} (self time, total {total:.0f} ms):")
         for e in events[:rows]:
             shapes = f"  {e.input_shapes}" if group else ""
             lines.append(f"  {getattr(e, key) / 1e3:9.1f} ms {e.count:6d}x  {e.key}{shapes}")
@@ -150,6 +219,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="also time the fast path with run.compile=true, interleaved with it")
     p.add_argument("--profile", action="store_true", help="print a profile of the fast path")
     p.add_argument("--rows", type=int, default=30, help="profile rows")
+    p.add_argument("--nudges", type=int, default=4,
+                   help="nudged fp32 agents giving fp32's own spread for the agreement check")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -166,17 +237,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"fast path: precision {cfg.run.precision} -> {fast.precision.name} on "
           f"{fast.device}, channels_last {fast.precision.channels_last}, "
           f"compile {cfg.run.compile}, numba vectors {_numba_vectors()}")
+    agree = True
     if not args.skip_fp32:
+        if args.nudges < 1:
+            p.error(f"--nudges must be at least 1, got {args.nudges}")
         base = _agent(cfg, "fp32", args)
-        ref = base.loss_metrics(batch, seed=0)
-        got = fast.loss_metrics(batch, seed=0)
-        print("loss agreement on the same initial weights, batch and posterior uniforms "
-              "(fp32 vs fast):")
-        for k in TERMS:
-            rel = abs(got[k] - ref[k]) / max(abs(ref[k]), 1e-8)
-            print(f"  {k:12s} fp32 {ref[k]:12.5f}  fast {got[k]:12.5f}  "
-                  f"abs {abs(got[k] - ref[k]):.2e}  rel {rel:.2e}")
-        print("\n".join(_grad_agreement(base, fast, batch)))
+        print("\n".join(_grad_agreement(base, fast, batch)))  # before any update
+        lines, agree = _update_agreement(base, fast, batch, cfg, args)
+        print("\n".join(lines), flush=True)
     agents, repeats = {}, {}
     if not args.skip_fp32:
         agents["fp32 eager"], repeats["fp32 eager"] = base, args.fp32_repeats or args.repeats
@@ -209,4 +277,4 @@ def main(argv: list[str] | None = None) -> int:
                   f"(median of {len(pairs)} interleaved pairs)")
     if args.profile:
         print(_profile(fast, batch, args.rows))
-    return 0
+    return 0 if agree else 1

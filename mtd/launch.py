@@ -58,8 +58,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key, e.g. --set replay.batch=8 (repeatable)")
     p.add_argument("--steps", type=int, default=None,
-                   help="env-step budget (default 200000, the paper's, whatever the preset; a resumed "
-                   "run keeps its own unless given, and a larger one extends it)")
+                   help="env-step budget (default 200000, the paper's, whatever the preset; "
+                   "a resumed run keeps its own unless given, and a larger one extends it)")
     p.add_argument("--seed", type=int, default=None,
                    help="seed, 0 <= seed < 2**32 (default 0; a resumed run keeps its own)")
     p.add_argument("--logdir", default=None,

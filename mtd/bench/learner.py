@@ -14,13 +14,14 @@ Before that, the agreement of the two from the same initial weights:
   imagination, actor and critic) on the same batch and noise: every metric it returns, beside
   the spread of float32 itself when its weights are nudged by up to half a bf16 rounding step
   (``--nudges`` agents, each weight times 1 + u, |u| <= 2**-9). The world model's loss terms
-  and the critic's loss are judged (``JUDGED``): a loss agrees when the fast path is within twice that spread of float32 or within 5 % of it,
-  whichever is wider (the nudge models the rounding of weights, not of every activation and
-  backward product, which through the 50-step observe loop moved the laptop preset's reward
-  loss by 7 % in a fast path its unit tests pass); the bench prints the verdict and exits 1
-  when a loss does not agree. Gradient norms, entropies and imagination statistics are
-  printed, not judged. This catches a fast path that computes another loss, not a small
-  kernel error: the kernels' exactness is what their unit tests check (``tests/test_*kernels*``,
+  and the critic's loss are judged (``JUDGED``): a loss agrees when the fast path is within
+  twice that spread of float32 or within 5 % of it, whichever is wider (the nudge models the
+  rounding of weights, not of every activation and backward product, which through the
+  50-step observe loop moved the laptop preset's reward loss by 7 % in a fast path whose unit
+  tests pass); the bench prints the verdict and exits 1 when a loss does not agree. Gradient
+  norms, entropies, imagination statistics and the actor's surrogate are printed, not
+  judged. This catches a fast path that computes another loss, not a small kernel error:
+  the kernels' exactness is what their unit tests check (``tests/test_*kernels*``,
   ``tests/test_observe_loop.py``, ``tests/test_fused.py``, against reference code);
 * the gradients of the encoder's and decoder's parameters on the same inputs and output
   gradients (LayerNorm parameters apart: their gradients are what PyTorch's bf16 LayerNorm

@@ -434,7 +434,14 @@ def test_resume_after_sigterm(tmp_path):
     bigger = 2 * cfg.replay.capacity
     stale = run_dir / "checkpoints" / ".latest.ckpt.k1ll3d.tmp"  # a save killed mid-write
     stale.write_bytes(b"x" * 1000)
+    # --steps on a resume must pass the steps taken (refused before Ray starts), and a larger
+    # budget extends the run: it goes on to 4000, and run.json records it
+    refused = subprocess.run([sys.executable, "-m", "mtd.launch", "--resume", str(run_dir),
+                              "--steps", str(first["env_steps"])], env=env, cwd=REPO,
+                             capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "is not above the" in refused.stderr, refused.stderr
     out = subprocess.run([sys.executable, "-m", "mtd.launch", "--resume", str(run_dir),
+                          "--steps", "4000",
                           "--set", f"replay.capacity={bigger}", "--no-progress"], env=env,
                          cwd=REPO, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stdout + out.stderr
@@ -443,34 +450,20 @@ def test_resume_after_sigterm(tmp_path):
     # run.json follows the run: the next --resume starts from the grown capacity (it fell
     # back to the first start's, and the shards deleted the episodes beyond it)
     info = runlog.read_run_info(run_dir)
-    assert info["config"]["replay"]["capacity"] == bigger
+    assert info["config"]["replay"]["capacity"] == bigger and info["steps"] == 4000
     assert [r["env_steps"] for r in info["resumes"]] == [first["env_steps"]]
     from mtd import launch
 
     plan = launch.prepare(launch.parse_args(["--resume", str(run_dir)]))
-    assert plan["cfg"].replay.capacity == bigger
+    assert plan["cfg"].replay.capacity == bigger and plan["steps"] == 4000  # kept
     # the resumed segment acted with the checkpoint's weights from its first step
     resumed = [line for line in runlog.read_stats(run_dir / "stats.jsonl")
                if line["env_step"] > first["env_steps"]]
     assert resumed and all(line["policy_version"] > 0 for line in resumed)
     assert not stale.exists()  # the learner cleaned it up
-    assert final["finished"] and final["env_steps"] >= 3000
+    assert final["finished"] and final["env_steps"] >= 4000
     assert final["updates"] == expected_updates(cfg, final["env_steps"])
     assert final["learner_restored"] is True
     assert final["episodes"] > first["episodes"]
     assert final["replay_episodes"] >= min(episodes_on_disk, 1)
-    # --steps extends a finished run: run.json records the new budget and the run goes on
-    # to it with its weights and replay; a budget it has already passed is refused
-    refused = subprocess.run([sys.executable, "-m", "mtd.launch", "--resume", str(run_dir),
-                              "--steps", str(final["env_steps"])], env=env, cwd=REPO,
-                             capture_output=True, text=True, timeout=120)
-    assert refused.returncode == 2 and "is not above the" in refused.stderr, refused.stderr
-    more = subprocess.run([sys.executable, "-m", "mtd.launch", "--resume", str(run_dir),
-                           "--steps", "4000", "--no-progress"], env=env, cwd=REPO,
-                          capture_output=True, text=True, timeout=600)
-    assert more.returncode == 0, more.stdout + more.stderr
-    extended = json.loads((run_dir / "summary.json").read_text())
-    assert extended["finished"] and extended["env_steps"] >= 4000
-    assert extended["updates"] == expected_updates(cfg, extended["env_steps"])
-    assert runlog.read_run_info(run_dir)["steps"] == 4000
-    assert len(runlog.read_run_info(run_dir)["resumes"]) == 2
+

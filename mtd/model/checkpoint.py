@@ -11,10 +11,10 @@ Layout of the encoded dict::
 
 Parameters and optimiser moments are stored as raw float32 in logical (contiguous) order and
 loaded back into each parameter's own memory layout (channels_last conv weights included),
-so a round trip is bit-exact at every precision. The
-file is written with :func:`mtd.atomic.atomic_write_bytes` (temporary file beside the target,
-fsync, ``os.replace``, directory fsync): a crash leaves the old checkpoint or the new one,
-never a torn file. The optimiser hyper-parameters come from the config of the loading agent.
+so a round trip is bit-exact at every precision. The file is written with
+:func:`mtd.atomic.atomic_write_bytes` (temporary file beside the target, fsync,
+``os.replace``, directory fsync): a crash leaves the old checkpoint or the new one, never a
+torn file. The optimiser hyper-parameters come from the config of the loading agent.
 """
 
 from __future__ import annotations

@@ -380,16 +380,26 @@ def test_a_learner_error_stops_the_run_with_a_summary(cluster, tmp_path):
     """A learner whose run() fails (its checkpoint directory replaced by a file, so the next
     periodic checkpoint cannot be written) stops the env actors and the run: summary.json
     names the error and a RunError says the periodic checkpoint is what stays."""
-    import shutil
-
     from mtd.runtime.driver import RunError
 
     cfg = tiny_cfg("run.checkpoint_every=10")
     run_dir = tmp_path / "run"
     thread, out = _run_in_thread(cfg, 100_000, run_dir)
     _wait(run_dir, lambda s: s["updates"] >= 5)
-    shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)
-    (run_dir / "checkpoints").write_text("not a directory")
+    # move the directory away and put a file in its place, each step atomic: a checkpoint
+    # being written meanwhile recreates the directory (atomic_write_bytes makes its parent),
+    # which is then moved away again
+    ckpt, blocker = run_dir / "checkpoints", tmp_path / "blocker"
+    for i in range(100):
+        blocker.write_text("not a directory")
+        if ckpt.is_dir():
+            os.rename(ckpt, tmp_path / f"moved-{i}")
+        try:
+            os.replace(blocker, ckpt)
+            break
+        except IsADirectoryError:
+            continue
+    assert ckpt.is_file()
     thread.join(timeout=600)
     assert not thread.is_alive()
     error = out.get("error")

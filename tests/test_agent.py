@@ -656,6 +656,7 @@ def test_learner_benchmark_runs(capsys):
     assert "loss agreement: 7 of 7 losses agree" in out
     assert "gradient agreement" in out and "LayerNorm weights and biases" in out
     assert "machine:" in out
+    assert "matrix products alone" not in out  # the test preset's fast path is float32 here
 
 
 def test_learner_benchmark_judges_the_fast_paths_losses(capsys, monkeypatch):
@@ -670,6 +671,9 @@ def test_learner_benchmark_judges_the_fast_paths_losses(capsys, monkeypatch):
     assert learner.main(argv) == 0
     out = capsys.readouterr().out
     assert "precision bf16 -> bf16" in out and "loss agreement: 7 of 7 losses agree" in out
+    # what the chip gains from bf16 on products alone, the ceiling of a precision speed-up
+    assert re.search(r"^matrix products alone \(768 x 2048 x 3072, .*\): fp32 \d+\.\d+ TFLOPS, "
+                     r"bf16 \d+\.\d+ TFLOPS: \d+\.\d+x", out, re.M), out
     real = learner._agent
 
     def broken(cfg, precision, args):

@@ -174,6 +174,45 @@ def _grad_agreement(base, fast, batch) -> list[str]:
     return lines
 
 
+CEILING_SHAPE = (768, 2048, 3072)  # about the imagination's GRU product (755 x 2048 x 3072)
+
+
+def _product_ceiling(device: torch.device, dtype: torch.dtype, repeats: int = 5) -> str:
+    """One matrix product of :data:`CEILING_SHAPE` in float32 and in the fast path's dtype,
+    interleaved, operands in cache: what the chip itself gains from the lower precision.
+    An update that is mostly products (a paper update: 60-80 % of its time) cannot gain much
+    more than this from precision alone, so the line says whether a ratio target is within
+    reach of the CPU or GPU at hand."""
+    m, k, n = CEILING_SHAPE
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(m, k, generator=gen).to(device)
+    b = torch.randn(k, n, generator=gen).to(device)
+    operands = {torch.float32: (a, b), dtype: (a.to(dtype), b.to(dtype))}
+    times: dict[torch.dtype, list[float]] = {d: [] for d in operands}
+
+    def once(d):
+        x, y = operands[d]
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        torch.mm(x, y)
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        return time.perf_counter() - t0
+
+    for d in operands:  # warm-up: oneDNN / cuBLAS pick and pack their kernels
+        once(d)
+    for _ in range(repeats):
+        for d in operands:
+            times[d].append(once(d))
+    tflops = {d: 2 * m * k * n / min(ts) / 1e12 for d, ts in times.items()}
+    name = str(dtype).removeprefix("torch.").replace("bfloat16", "bf16").replace("float16", "fp16")
+    return (f"matrix products alone ({m} x {k} x {n}, operands in cache, best of {repeats}): "
+            f"fp32 {tflops[torch.float32]:.2f} TFLOPS, {name} {tflops[dtype]:.2f} TFLOPS: "
+            f"{tflops[dtype] / tflops[torch.float32]:.2f}x, about the most {name} can gain "
+            f"over fp32 in an update made of products")
+
+
 def _profile(agent, batch, rows: int) -> str:
     from torch.profiler import ProfilerActivity, profile
 
@@ -238,6 +277,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"fast path: precision {cfg.run.precision} -> {fast.precision.name} on "
           f"{fast.device}, channels_last {fast.precision.channels_last}, "
           f"compile {cfg.run.compile}, numba vectors {_numba_vectors()}")
+    if fast.precision.dtype is not None:
+        print(_product_ceiling(fast.device, fast.precision.dtype), flush=True)
     agree = True
     if not args.skip_fp32:
         if args.nudges < 1:

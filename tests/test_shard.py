@@ -382,6 +382,9 @@ def test_no_candidate_anywhere_is_a_clear_error():
         with pytest.raises(ValueError, match=r"strategy 'NaNc' \(NaNc\) has no candidate task at "
                                              r"any window start \(L=3\) of the 1 episodes"):
             shard.sample(4, 3, "NaNc")
+    with pytest.warns(UserWarning), \
+            pytest.raises(ValueError, match=r"strategy 'NaNc' \(NaNc\) has no candidate"):
+        shard.sample(4, 3, frozenset({"nanc"}))  # a set in lower case is named canonically too
     no_completion = ReplayShard_with([fixed_episode([0] * 6, [], k=2)])
     with pytest.raises(NoCandidateError, match="strategy 'fc'"):  # a ValueError
         no_completion.sample(2, 2, "fc")

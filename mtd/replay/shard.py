@@ -324,7 +324,7 @@ class ReplayShard:
         length = _positive("length", length)
         if not isinstance(prioritize_ends, (bool, np.bool_)):
             raise ValueError(f"prioritize_ends must be True or False, got {prioritize_ends!r}")
-        variations = strategy if isinstance(strategy, frozenset) else parse_strategy(strategy)
+        variations = parse_strategy(strategy)  # also a frozenset: canonical spelling
         table = allowed_table(variations)
         if not table.any():
             raise ValueError("the empty strategy has no candidates; give at least one of "

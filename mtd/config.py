@@ -56,7 +56,7 @@ class EnvConfig:
     length: int = 10000  # time limit in env steps
     health_reward: float = 0.1  # weight of Crafter's health shaping in every task's reward
     area: tuple[int, int] = (64, 64)  # Crafter world size in cells
-    size: tuple[int, int] = (64, 64)  # observation image size in pixels
+    size: tuple[int, int] = (64, 64)  # image (width, height) in pixels, Crafter's order: (H, W, 3)
     tiny_tasks: int = 4  # kind tiny: number of tasks (objects)
     tiny_grid: int = 5  # kind tiny: room size in cells
 
@@ -279,6 +279,19 @@ def resolve_config(name_or_path: str | Path) -> Path:
         raise ConfigError(f"unknown config {str(name_or_path)!r}: give a preset name "
                           f"({', '.join(PRESETS)}) or a path to a .yaml file")
     return preset
+
+
+def same_config(given: str, stored: str) -> bool:
+    """Whether two config names mean one file: a preset name and its file (``paper`` and
+    ``configs/paper.yaml``), or two paths to one file (a stored path that no longer exists
+    must be given as stored). What a resume and a rerun sweep compare a run's
+    ``config_name`` with."""
+    if given == stored:
+        return True
+    try:
+        return resolve_config(given).resolve() == resolve_config(stored).resolve()
+    except ConfigError:
+        return False
 
 
 def load_config(name_or_path: str | Path = "laptop", overrides: Iterable[str] = ()) -> Config:

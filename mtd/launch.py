@@ -27,7 +27,7 @@ from pathlib import Path
 
 from mtd import runlog
 from mtd.config import (ConfigError, apply_overrides, config_from_dict, load_config,
-                        resolve_config)
+                        same_config)
 
 EXIT_USAGE = 2
 EXIT_FAILED = 1
@@ -129,17 +129,6 @@ def _same_strategy(given: str, stored: str) -> bool:
         return given == stored
 
 
-def _same_config(given: str, stored: str) -> bool:
-    """A preset name and its file (``paper`` and ``configs/paper.yaml``), or two paths to one
-    file (a stored path that no longer exists must be given as stored)."""
-    if given == stored:
-        return True
-    try:
-        return resolve_config(given).resolve() == resolve_config(stored).resolve()
-    except ConfigError:
-        return False
-
-
 def prepare(args: argparse.Namespace) -> dict:
     """Validates every argument; returns what the run needs. Raises :class:`UsageError`."""
     from mtd.replay import parse_strategy
@@ -168,7 +157,7 @@ def prepare(args: argparse.Namespace) -> dict:
                              "resumed run has taken; leave it out to go on to the run's "
                              "budget, or give a larger one to extend the run")
         given = {"--strategy": (args.strategy, info["strategy"], _same_strategy),
-                 "--config": (args.config, info["config_name"], _same_config),
+                 "--config": (args.config, info["config_name"], same_config),
                  "--seed": (args.seed, int(info["seed"]), operator.eq)}
         for flag, (value, stored_value, same) in given.items():
             if value is not None and not same(value, stored_value):

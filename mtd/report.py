@@ -61,8 +61,15 @@ class RunData:
 
     @property
     def last_write_age_s(self) -> float:
-        """Seconds since anything in the run directory's top level was last written."""
-        times = [p.stat().st_mtime for p in self.path.iterdir()]
+        """Seconds since anything in the run directory's top level was last written. A live
+        run's atomic writes make and rename temporary files meanwhile: an entry gone between
+        the listing and its ``stat`` is skipped (the file it was renamed to is listed)."""
+        times = []
+        for p in self.path.iterdir():
+            try:
+                times.append(p.stat().st_mtime)
+            except FileNotFoundError:
+                continue
         return max(0.0, time.time() - max(times, default=0.0))
 
     @property
@@ -76,9 +83,16 @@ class RunData:
 
 
 def load_run(path: str | Path, steps: int | None = None) -> RunData:
+    """A run scored over its episodes that ended by env step ``steps`` and by its own budget
+    (``run.json``'s ``steps``), as its ``summary.json`` is: env actors are granted steps in
+    units of their env count, so a budget that is not a multiple of it is passed by a few
+    steps, and episodes ending there do not count."""
     path = Path(path)
     info = runlog.read_run_info(path)
     names = list(info["task_names"])
+    budget = int(info.get("steps") or 0)
+    if budget > 0:
+        steps = budget if steps is None else min(steps, budget)
     train = runlog.filter_stats(runlog.read_stats(path / runlog.STATS), steps, mode="train")
     evals = runlog.filter_stats(runlog.read_stats(path / runlog.EVAL_STATS), steps, mode=None)
 

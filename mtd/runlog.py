@@ -70,6 +70,7 @@ SUMMARY_KEYS = (
     "assigned_rates", "finished", "wall_time_s",
 )
 _ACH = "achievement_"
+MODES = ("train", "eval")  # a stats line's mode: training episodes, greedy evaluation
 _RESERVED = ("length", "reward", "assigned", "completed", "completed_while_assigned",
              "env_step", "policy_version", "time", "mode")
 
@@ -95,7 +96,7 @@ def episode_stats(record: Mapping[str, np.ndarray], achievements: Mapping[str, i
     k = len(summary["completed"])
     if len(names) != k:
         raise ValueError(f"task_names has {len(names)} names but the record has {k} tasks")
-    if mode not in ("train", "eval"):
+    if mode not in MODES:
         raise ValueError(f"mode must be 'train' or 'eval', got {mode!r}")
     line: dict[str, Any] = {"length": int(summary["length"]),
                             "reward": round(float(summary["reward"]), 4)}
@@ -237,9 +238,14 @@ def _line_problem(line: Mapping[str, Any]) -> str:
             if required:
                 return f"stats line lacks {key!r}"
             continue
-        if not number(line[key], integral):
+        if not number(line[key], integral) or (integral and line[key] < 0):
             return f"stats line has {key}={line[key]!r}; expected a finite " + \
-                ("integer" if integral else "number")
+                ("integer >= 0" if integral else "number")
+    if line.get("mode", "train") not in MODES:
+        return f"stats line has mode={line['mode']!r}; expected one of {', '.join(MODES)}"
+    for key, value in line.items():
+        if key.startswith(_ACH) and not (number(value, True) and value >= 0):
+            return f"stats line has {key}={value!r}; expected a count (an integer >= 0)"
     for key in ("completed", "assigned", "completed_while_assigned"):
         value = line.get(key, [])
         if not isinstance(value, list) or not all(isinstance(n, str) for n in value):
@@ -315,6 +321,16 @@ class EpisodeTracker:
         self._recent: collections.deque = collections.deque(maxlen=window)
         self._all: list[dict] = []
         self._cache: tuple[int, dict[str, float]] | None = None
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike, mode: str, task_names: Sequence[str] = TASKS,
+                  window: int = 100) -> "EpisodeTracker":
+        """A tracker holding the ``mode`` lines already in a stats file (none when it does not
+        exist): a resumed run's curves go on from its stored episodes."""
+        tracker = cls(task_names, window)
+        for line in filter_stats(read_stats(path), mode=mode):
+            tracker.add(line)
+        return tracker
 
     def add(self, line: Mapping[str, Any]) -> None:
         (summary,) = summaries_from_stats([line], self.task_names)

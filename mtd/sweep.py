@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
 from mtd import runlog
-from mtd.config import ConfigError, config_to_dict, load_config
+from mtd.config import ConfigError, config_to_dict, load_config, same_config
 
 __all__ = ["SweepError", "RunSpec", "parse_strategies", "plan", "run_state", "run_resources",
            "parallel_from_resources", "launch_command", "run_sweep", "main"]
@@ -123,8 +123,10 @@ def _differences(info: Mapping, spec: RunSpec, steps: int, config_name: str,
         diffs.append(f"seed {info['seed']} (asked {spec.seed})")
     if int(info["steps"]) != steps:
         diffs.append(f"steps {info['steps']} (asked {steps})")
-    if str(info["config_name"]) != config_name:
+    if not same_config(config_name, str(info["config_name"])):
         diffs.append(f"config {info['config_name']} (asked {config_name})")
+    # values the stored run.json has: a key it lacks (a run.json of an older version) is
+    # not a difference
     for section, values in config.items():
         have = (info.get("config") or {}).get(section) or {}
         for key, value in values.items():

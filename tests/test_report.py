@@ -153,6 +153,36 @@ def test_steps_cut_is_respected(sweep, tmp_path):
     assert "ended by env step 3,000" in (tmp_path / "out" / "report.md").read_text()
 
 
+def test_episodes_past_a_runs_budget_are_not_counted(tmp_path):
+    """As in summary.json: env actors are granted steps in units of their env count, so a
+    run may pass its budget by a few steps; episodes ending there are not scored, with or
+    without --steps (a larger --steps does not lift the run's own budget)."""
+    write_synthetic_run(tmp_path / "r", "nr", 0, 10, steps=1, finished=None)
+    lines = runlog.read_stats(tmp_path / "r" / runlog.STATS)
+    budget = lines[6]["env_step"] + 1  # 7 episodes end by the budget, 3 past it
+    info = runlog.read_run_info(tmp_path / "r")
+    runlog.write_run_info(tmp_path / "r", {**info, "steps": budget})
+    for steps in (None, 10 * budget):
+        run = report.load_run(tmp_path / "r", steps)
+        assert len(run.train) == 7 and run.covered == lines[6]["env_step"]
+    assert len(report.load_run(tmp_path / "r", lines[2]["env_step"]).train) == 3
+
+
+def test_a_report_of_a_live_run_survives_its_atomic_writes(tmp_path, monkeypatch):
+    """The driver rewrites state.json every 0.5 s through a temporary file: one listed and
+    then renamed away before its stat is skipped (it failed the whole report)."""
+    write_synthetic_run(tmp_path / "r", "nr", 0, 3, finished=None)
+    run = report.load_run(tmp_path / "r")
+    real = Path.iterdir
+
+    def iterdir(self):
+        yield self / ".state.json.gone.tmp"  # renamed away before the stat
+        yield from real(self)
+
+    monkeypatch.setattr(Path, "iterdir", iterdir)
+    assert 0 <= run.last_write_age_s < 3600
+
+
 def test_eval_episodes_are_reported_separately(sweep, tmp_path):
     root, _ = sweep
     data = report.write_report([root], tmp_path / "out", curves="none")

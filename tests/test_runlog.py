@@ -206,6 +206,12 @@ def test_torn_last_line_is_ignored_and_cut_before_appending(tmp_path):
     ('{"length": 5, "reward": 0, "env_step": null}', "env_step=None"),
     ('{"length": 5, "reward": 0, "completed": "wake_up"}', "completed='wake_up'; expected a "
                                                            "list of task names"),
+    ('{"length": -3, "reward": 0}', "length=-3; expected a finite integer >= 0"),
+    ('{"length": 5, "reward": 0, "env_step": -1}', "env_step=-1; expected a finite integer"),
+    ('{"length": 5, "reward": 0, "mode": "Train"}', "mode='Train'; expected one of train, eval"),
+    ('{"length": 5, "reward": 0, "achievement_wake_up": null}', "achievement_wake_up=None; "
+                                                                "expected a count"),
+    ('{"length": 5, "reward": 0, "achievement_wake_up": "1"}', "achievement_wake_up='1'"),
 ])
 def test_malformed_stats_lines_name_the_file_and_line(tmp_path, line, match):
     """Lines the scores cannot use are refused where they are read, naming the file and the
@@ -262,6 +268,20 @@ def test_episode_tracker_scalars_match_metrics():
     assert all(isinstance(v, float) for v in sc.values())
     with pytest.raises(ValueError):
         runlog.EpisodeTracker(TASKS, window=0)
+
+
+def test_a_resumed_runs_trackers_start_from_its_stored_episodes(tmp_path):
+    """The driver's trackers on --resume: training from stats.jsonl, greedy evaluation from
+    eval.jsonl (it started empty, so TensorBoard's eval_greedy curves restarted at zero)."""
+    write_synthetic_run(tmp_path, "cpa", 0, 12, eval_episodes=5, finished=None)
+    train = runlog.EpisodeTracker.from_file(tmp_path / runlog.STATS, "train", TASKS)
+    evals = runlog.EpisodeTracker.from_file(tmp_path / runlog.EVAL_STATS, "eval", TASKS)
+    assert len(train) == 12 and len(evals) == 5
+    direct = runlog.EpisodeTracker(TASKS)
+    for line in runlog.read_stats(tmp_path / runlog.EVAL_STATS):
+        direct.add(line)
+    assert evals.scalars() == direct.scalars() and evals.scalars() != train.scalars()
+    assert len(runlog.EpisodeTracker.from_file(tmp_path / "none.jsonl", "eval", TASKS)) == 0
 
 
 def test_run_info_and_summary_files(tmp_path):

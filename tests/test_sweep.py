@@ -203,6 +203,14 @@ def test_a_directory_holding_another_run_stops_the_sweep_before_it_starts(tmp_pa
                         log=quiet)
     info["config"]["run"]["train_every"] = load_config("test").run.train_every
     runlog.write_run_info(logdir / "cpa-seed0", info)
+    # the config by name: its preset file is the same config, another preset is not
+    from mtd.config import CONFIG_DIR
+
+    assert sweep.run_sweep("cpa", 1, 1000, config=str(CONFIG_DIR / "test.yaml"), logdir=logdir,
+                           launch_cmd=launch, dry_run=True, log=quiet) == 0
+    with pytest.raises(sweep.SweepError, match=r"config test \(asked laptop\)"):
+        sweep.run_sweep("cpa", 1, 1000, config="laptop", logdir=logdir, launch_cmd=launch,
+                        overrides=["replay.prefill=100"], log=quiet)
     (logdir / "nr-seed0").mkdir()
     (logdir / "nr-seed0" / "notes.txt").write_text("mine")
     with pytest.raises(sweep.SweepError, match="not a run directory"):

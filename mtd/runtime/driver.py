@@ -211,11 +211,12 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
     failure, learner_failed = None, False
     if run.evaluator is not None:
         run.evaluator.run.remote()
-    tracker = runlog.EpisodeTracker(spec["task_names"])
-    for line in runlog.read_stats(run_dir / runlog.STATS):  # resumed runs keep their history
-        if line.get("mode", "train") == "train":
-            tracker.add(line)
-    eval_tracker, eval_seen = runlog.EpisodeTracker(spec["task_names"]), 0
+    # resumed runs keep their history, training and greedy evaluation alike (TensorBoard's
+    # cumulative and rolling curves go on from the stored episodes instead of from zero)
+    tracker = runlog.EpisodeTracker.from_file(run_dir / runlog.STATS, "train", spec["task_names"])
+    eval_tracker = runlog.EpisodeTracker.from_file(run_dir / runlog.EVAL_STATS, "eval",
+                                                   spec["task_names"])
+    eval_seen = len(eval_tracker)
     lag = [0.0, 0]  # sum, count
     writer = SummaryWriter(str(run_dir / runlog.TB_DIR))
     bar = _Progress(steps, state["env_steps"], progress)

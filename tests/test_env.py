@@ -147,6 +147,36 @@ def test_all_tasks_completed_terminates():
         assert trunc
 
 
+def test_several_completions_in_one_step_with_the_assigned_task_among_them():
+    """Each completed task gets its +1 that step; the scalar reward is the assigned task's;
+    the new assignment is drawn among the tasks still open after the step."""
+    from mtd.tasks import TASK_INDEX
+
+    coal = TASK_INDEX["collect_coal"]
+    env = MultiTaskCrafter(area=(16, 16), assignment=np.eye(NUM_TASKS)[coal])
+    env.reset(seed=1)
+    done = [TASK_INDEX[n] for n in ("collect_coal", "collect_diamond", "eat_cow")]
+    for j in done:
+        env._env._player.achievements[TASKS[j]] = 1  # unlocked by this step
+    obs, r, term, trunc, info = env.step(env.action_names.index("noop"))
+    assert sorted(np.flatnonzero(info["task_completed"])) == sorted(done)
+    assert info["assigned"] == coal and r == info["task_rewards"][coal]
+    assert r >= 0.9 and all(info["task_rewards"][j] >= 0.9 for j in done)
+    new = int(np.argmax(obs["task"]))
+    assert new not in done and not env.completed[new] and not (term or trunc)
+
+
+def test_the_assigned_task_completing_on_the_last_step_truncates_with_its_reward():
+    env = MultiTaskCrafter(area=(16, 16), length=3, assignment=np.eye(NUM_TASKS)[5])
+    env.reset(seed=2)
+    noop = env.action_names.index("noop")
+    env.step(noop), env.step(noop)
+    env._env._player.achievements[TASKS[5]] = 1
+    obs, r, term, trunc, info = env.step(noop)
+    assert trunc and not term and info["assigned"] == 5 and info["task_completed"][5]
+    assert r >= 0.9 and np.argmax(obs["task"]) != 5  # the observation shows the next task
+
+
 def test_determinism_same_seed_same_rollout():
     def rollout(env, seed):
         return [(o["image"].copy(), o["task"].copy(), r, te, tr)

@@ -23,11 +23,20 @@ def test_check_env():
     ({"num_tasks": 9}, r"num_tasks must be in \[1, 8\]"),
     ({"num_tasks": 0}, r"num_tasks must be in \[1, 8\]"),
     ({"grid": 5, "size": (16, 16)}, "too small for a 5-cell room"),
+    ({"size": (32, 32, 3)}, r"size must be \(width, height\) in pixels"),
     ({"render_mode": "human"}, "render_mode"),
 ])
 def test_bad_constructor_args(kwargs, match):
     with pytest.raises((ValueError, TypeError), match=match):
         TinyMultiTask(**kwargs)
+
+
+def test_size_is_width_height_as_in_crafter():
+    """env.size means one thing for both env kinds: (width, height), images (H, W, 3)."""
+    env = TinyMultiTask(size=(48, 32))
+    obs, _ = env.reset(seed=0)
+    assert obs["image"].shape == env.observation_space["image"].shape == (32, 48, 3)
+    assert env.observation_space.contains(obs)
 
 
 def test_bad_actions_are_refused_before_the_agent_moves():

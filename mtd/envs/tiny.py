@@ -45,6 +45,8 @@ class TinyMultiTask(gym.Env):
             raise ValueError(f"num_tasks must be in [1, 8], got {num_tasks!r}")
         if int(length) < 1:
             raise ValueError(f"length must be a positive number of steps, got {length!r}")
+        if len(tuple(size)) != 2:
+            raise ValueError(f"size must be (width, height) in pixels, got {tuple(size)!r}")
         if min(int(s) for s in size) // int(grid) < 5:
             raise ValueError(f"size {tuple(size)!r} is too small for a {grid}-cell room: each "
                              f"cell needs at least 5 pixels, i.e. size >= {5 * int(grid)}")
@@ -56,7 +58,10 @@ class TinyMultiTask(gym.Env):
                                 ("red", "green", "blue", "yellow", "magenta", "cyan", "orange",
                                  "grey")[:num_tasks])
         self.action_names = ("noop", "left", "right", "up", "down")
-        self._grid, self._length, self._size = grid, int(length), tuple(int(s) for s in size)
+        # size is (width, height) in pixels, as Crafter's (and so env.size) means it; the
+        # image is (height, width, 3)
+        width, height = (int(s) for s in size)
+        self._grid, self._length, self._size = grid, int(length), (height, width)
         self._tasks = TaskAssignment(num_tasks, assignment)
         self._default_seed = seed
         self.render_mode = render_mode

@@ -225,6 +225,30 @@ def test_a_resumed_run_plays_new_worlds():
     assert not any(np.array_equal(x, y) for x, y in zip(a, b))
 
 
+def test_env_actors_sample_their_actions_apart():
+    """Each env actor's policy copy samples with its own seed (they all had the default one,
+    so with the same weights and near-uniform probabilities they took the same actions), and
+    an actor rebuilt with the same arguments samples as before."""
+    import torch
+
+    from mtd.model import Agent
+    from mtd.runtime.actors import EnvActor
+
+    cfg = load_config("test")
+    spec = env_spec(cfg)
+    weights = Agent(cfg, spec["num_tasks"], spec["num_actions"], spec["image_shape"],
+                    seed=0).get_weights()
+
+    def draws(index):
+        actor = EnvActor(index, config_to_dict(cfg), spec, None, [None], seed=0)
+        policy = actor._make_policy()
+        policy.set_weights(weights)
+        return torch.rand(8, generator=policy.generator)
+
+    first, second, again = draws(0), draws(1), draws(0)
+    assert torch.equal(first, again) and not torch.equal(first, second)
+
+
 @pytest.fixture(scope="module")
 def cluster():
     with local_cluster(workers=2, cpus_per_worker=2, head_cpus=0) as (c, worker_ids):

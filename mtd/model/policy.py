@@ -12,7 +12,8 @@ Greedy acting (evaluation) is DreamerV2's: the actor's mode on a sampled latent
 ``run.eval_state_mean: true`` the latent is the posterior's mode too, which makes greedy
 acting deterministic.
 
-matching the world model's training convention (the action stored at step t is the one that
+The carried action a_{t-1} is the one the record stores at step t, matching the world
+model's training convention (the action stored at step t is the one that
 led to x_t). Acting runs without autograd, with the networks under the agent's precision policy
 (bf16 autocast for large models on AMX / AVX-512-BF16 CPUs, as training) and the carried state,
 sampling and probabilities in float32. The caller owns the state: an opaque dict of tensors,

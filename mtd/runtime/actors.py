@@ -77,6 +77,7 @@ class EnvActor:
                 + 1_000_003 * int(segment))
         envs = [make_env(self.cfg.env, seed=base + i) for i in range(self.cfg.run.envs_per_actor)]
         self.collector = Collector(envs, seed=base)
+        self.seed = base  # of its envs, random actions and policy sampling: each actor its own
         self.policy = None
         self.version = 0
         self._latest = None
@@ -112,12 +113,19 @@ class EnvActor:
             self._retry_at = time.monotonic() + 1.0
             return
         if self.policy is None:
-            from mtd.model import Policy
-
-            self.policy = Policy(self.cfg, self.spec["num_tasks"], self.spec["num_actions"],
-                                 self.spec["image_shape"])
+            self.policy = self._make_policy()
         self.policy.set_weights(weights)
         self.version = self.collector.policy_version = int(version)
+
+    def _make_policy(self):
+        """The actor's policy copy, its sampling generator seeded with the actor's own seed:
+        with one seed for all (Policy's default), every actor and every restart drew the same
+        numbers at its n-th call, and near-uniform action probabilities made actors in
+        different worlds take the same action three times in four."""
+        from mtd.model import Policy
+
+        return Policy(self.cfg, self.spec["num_tasks"], self.spec["num_actions"],
+                      self.spec["image_shape"], seed=self.seed)
 
     def _send(self, finished: list) -> None:
         lines = []
@@ -176,7 +184,7 @@ class EvalActor:
         self.spec, self.coordinator = spec, coordinator
         self.seed = seed * 7 + 100_003
         self.policy = Policy(self.cfg, spec["num_tasks"], spec["num_actions"],
-                             spec["image_shape"])
+                             spec["image_shape"], seed=self.seed)
         self.rounds = 0
 
     def _play(self, version: int) -> list[dict]:

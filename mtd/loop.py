@@ -124,6 +124,10 @@ def train(cfg: Config, strategy, steps: int, seed: int = 0, agent=None,
     ``steps`` and ``replay.prefill`` round up to a multiple of it. After the prefill the
     loop keeps ``(env_steps - prefill) // train_every`` updates done; until the first
     episode has finished there is nothing to sample, and the updates owed by then run at once.
+
+    ``agent`` (default: a new one from ``seed``) may be one trained before: it goes on from its
+    own counters, but the loop's replay is new, so the random prefill and the update
+    schedule start again. Episodes are stamped with ``agent.updates`` when they finish.
     """
     from mtd.replay import ReplayShard, parse_strategy
 
@@ -152,7 +156,7 @@ def train(cfg: Config, strategy, steps: int, seed: int = 0, agent=None,
                                      prioritize_ends=cfg.replay.prioritize_ends)
                 result.last_metrics = agent.train_step(batch)
                 result.updates += 1
-                collector.policy_version = result.updates
+                collector.policy_version = agent.updates  # as get_weights() stamps it
                 if on_update:
                     on_update(result.updates, result.last_metrics)
     result.env_steps = collector.steps

@@ -17,7 +17,8 @@ key                  shape, dtype         meaning at index s
 ===================  ===================  =================================================
 
 Optional keys (() int64 each): ``policy_version``, the learner version that collected the
-episode; ``episode_key``, a random id the sender gives the episode so that a replay shard
+episode (the version the collector held when the episode finished: an episode that straddles
+a weights update, or the end of the random prefill, carries the later one); ``episode_key``, a random id the sender gives the episode so that a replay shard
 stores a retried send once (:meth:`mtd.replay.ReplayShard.add`).
 
 The codec is msgpack with NumPy arrays as an ext type (dtype, shape, raw bytes) and a CRC32 of

@@ -1,0 +1,54 @@
+"""The Ray-free loop's schedule (:func:`mtd.loop.train`) with a stub agent: prefill, update
+count, episode stamps. The learning itself is tests/test_learning.py."""
+
+import numpy as np
+import pytest
+
+from mtd.config import load_config
+from mtd.loop import train
+
+
+class StubAgent:
+    """Acts at random, counts updates; ``updates`` may start above 0 (an agent trained before)."""
+
+    def __init__(self, updates: int = 0):
+        self.updates = updates
+        self.acted = 0  # env steps the policy chose
+        self.rng = np.random.default_rng(0)
+
+    def policy(self, obs, state, greedy=False):
+        n = obs["image"].shape[0]
+        self.acted += n
+        return self.rng.integers(0, 5, n), state
+
+    def train_step(self, batch):
+        assert batch["image"].shape[:2] == (2, 4)
+        self.updates += 1
+        return {"model_loss": 1.0}
+
+
+@pytest.mark.parametrize("prefill, every, steps, envs", [(40, 2, 200, 2), (41, 3, 150, 2),
+                                                        (7, 5, 123, 4)])
+def test_prefill_and_update_schedule(prefill, every, steps, envs):
+    cfg = load_config("tiny", [f"replay.prefill={prefill}", f"run.train_every={every}",
+                               f"run.envs_per_actor={envs}", "replay.batch=2",
+                               "replay.length=4"])
+    stub = StubAgent()
+    _, result = train(cfg, "cpa", steps, seed=0, agent=stub)
+    assert result.env_steps == -(-steps // envs) * envs  # whole batched steps
+    assert result.env_steps - stub.acted == -(-prefill // envs) * envs  # random prefill
+    assert result.updates == stub.updates == (result.env_steps - prefill) // every
+
+
+def test_episodes_are_stamped_with_the_agents_update_count():
+    """As get_weights() stamps weights: an agent trained before goes on from its count."""
+    cfg = load_config("tiny", ["replay.prefill=20", "run.train_every=2", "replay.batch=2",
+                               "replay.length=4"])
+    stamps = []
+    stub = StubAgent(updates=100)
+    _, result = train(cfg, "cpa", 300, seed=0, agent=stub,
+                      on_episode=lambda item, step: stamps.append(
+                          int(item.record["policy_version"])))
+    assert stub.updates == 100 + result.updates and result.updates > 50
+    assert stamps and stamps == sorted(stamps) and stamps[-1] > 100
+    assert set(stamps) <= {0} | set(range(100, stub.updates + 1))

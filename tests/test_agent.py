@@ -350,6 +350,74 @@ def test_checkpoint_keeps_the_grad_scalers_ints(tmp_path):
         assert scaler.state_dict() == a.scalers[k].state_dict()
 
 
+def test_a_cpu_policy_of_an_fp16_learner_acts_as_auto():
+    """Env actors build CPU policies from the run's config; run.precision=fp16 (a CUDA
+    learner's choice) raised there in every actor."""
+    cfg = _cfg("run.precision=fp16")
+    policy = Policy(cfg, K, A, IMG)
+    assert policy.precision.name == Policy(_cfg("run.precision=auto"), K, A, IMG).precision.name
+    obs = {"image": np.zeros((2,) + IMG, np.uint8), "task": np.eye(K, dtype=np.float32)[:2],
+           "is_first": np.ones(2, bool)}
+    actions, _ = policy(obs, None)
+    assert actions.shape == (2,)
+
+
+def test_profile_keys_name_attributes_of_averaged_profiler_events():
+    """The bench's --profile sorts torch.profiler's averaged events by these; CUDA's
+    ``self_cuda_time_total`` does not exist on them (the GPU check's profile step crashed)."""
+    from torch.autograd.profiler_util import FunctionEventAvg
+
+    from mtd.bench.learner import PROFILE_KEYS
+
+    event = FunctionEventAvg()
+    for device, keys in PROFILE_KEYS.items():
+        for key in keys:
+            assert isinstance(getattr(event, key), (int, float)), (device, key)
+
+
+def test_adams_t_skips_the_steps_loss_scaling_skips():
+    """fp16 (CUDA) scales losses; a step with inf gradients is skipped by GradScaler and not
+    counted by fused AdamW, so the TF-style epsilon's t must not count it either (it ran one
+    ahead per skipped step). Shown with CPU GradScalers on the critic's optimiser."""
+    from mtd.model.agent import tf_adam_eps
+
+    a = _agent()
+    a.scalers = {k: torch.amp.GradScaler("cpu") for k in ("model", "actor", "critic")}
+    params = list(a.critic.parameters())
+
+    def loss(scale):
+        return sum((p * scale).sum() for p in params)
+
+    a._step("critic", loss(1.0), params)
+    a._step("critic", loss(float("inf")), params)  # skipped
+    assert a.optimizer_steps("critic") == 1
+    a._step("critic", loss(1.0), params)
+    assert a.optimizer_steps("critic") == 2
+    eps, beta2 = a.cfg.optim.eps, a.critic_opt.param_groups[0]["betas"][1]
+    assert a.critic_opt.param_groups[0]["eps"] == tf_adam_eps(eps, beta2, 2)
+
+
+def test_a_checkpoint_from_the_other_device_type_reseeds_the_training_generator(tmp_path):
+    """A CUDA checkpoint's training generator state (Philox, 16 bytes) cannot be set on a
+    CPU generator, nor the reverse: the resume goes on, reseeded from the seed and the update
+    count, with a warning (it raised a RuntimeError inside the restarted learner)."""
+    from mtd import records
+    from mtd.model.agent import TRAIN_SEED_OFFSET
+
+    a = _agent(seed=3)
+    a.train_step(_batch())
+    a.save(tmp_path / "agent.mtd")
+    data = records.decode((tmp_path / "agent.mtd").read_bytes())
+    data["rng"]["train"] = np.arange(16, dtype=np.uint8)  # a CUDA generator's state
+    (tmp_path / "cuda.mtd").write_bytes(records.encode(data))
+    other = _agent(seed=3)
+    with pytest.warns(RuntimeWarning, match="saved on another device type"):
+        other.load(tmp_path / "cuda.mtd")
+    assert other.updates == 1 and _same_params(a, other)
+    want = torch.Generator("cpu").manual_seed(3 + TRAIN_SEED_OFFSET + 1).get_state()
+    assert torch.equal(other.generator.get_state(), want)
+
+
 @pytest.mark.parametrize("precision,preset", [("fp32", "test"), ("bf16", "laptop")])
 def test_same_seed_gives_the_same_updates_in_another_process(precision, preset, monkeypatch):
     """Two updates of a seeded agent on a fixed batch give bit-identical metrics here and in

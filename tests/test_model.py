@@ -290,6 +290,25 @@ def test_precision_resolution():
     assert auto.name in ("fp32", "bf16")
 
 
+def test_auto_on_cuda_takes_bf16_only_where_the_gpu_has_it(monkeypatch):
+    """PyTorch's is_bf16_supported() counts emulation by default (a T4 or V100 says yes);
+    ``auto`` asks for hardware bf16 and takes fp16 with loss scaling otherwise. Resolved for
+    a CUDA device without a GPU: only the answer of the check is faked."""
+    from mtd.model import precision
+
+    asked = []
+
+    def supported(including_emulation=True):
+        asked.append(including_emulation)
+        return including_emulation  # an emulating, pre-Ampere GPU
+
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", supported)
+    got = precision.resolve_precision("auto", torch.device("cuda"))
+    assert got.name == "fp16" and got.needs_scaler and asked == [False]
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda including_emulation=True: True)
+    assert precision.resolve_precision("auto", torch.device("cuda")).name == "bf16"
+
+
 def _assert_bf16_gradients_close(mod, x, g, want):
     """Under bf16 autocast: bf16 output, float32 input/weight/bias gradients within 2 % of
     ``want`` (the float32 ones)."""

@@ -190,15 +190,18 @@ def _product_ceiling(device: torch.device, dtype: torch.dtype, repeats: int = 5)
     operands = {torch.float32: (a, b), dtype: (a.to(dtype), b.to(dtype))}
     times: dict[torch.dtype, list[float]] = {d: [] for d in operands}
 
+    inner = 50 if device.type == "cuda" else 1  # a GPU product takes ~20 us: time 50 of them
+
     def once(d):
         x, y = operands[d]
         if device.type == "cuda":
             torch.cuda.synchronize()
         t0 = time.perf_counter()
-        torch.mm(x, y)
+        for _ in range(inner):
+            torch.mm(x, y)
         if device.type == "cuda":
             torch.cuda.synchronize()
-        return time.perf_counter() - t0
+        return (time.perf_counter() - t0) / inner
 
     for d in operands:  # warm-up: oneDNN / cuBLAS pick and pack their kernels
         once(d)
@@ -213,6 +216,12 @@ def _product_ceiling(device: torch.device, dtype: torch.dtype, repeats: int = 5)
             f"over fp32 in an update made of products")
 
 
+# the profiler's averaged events' (FunctionEventAvg) self and total time per device type:
+# they have no ``self_cuda_time_total`` (only FunctionEvent has, deprecated)
+PROFILE_KEYS = {"cpu": ("self_cpu_time_total", "cpu_time_total"),
+                "cuda": ("self_device_time_total", "device_time_total")}
+
+
 def _profile(agent, batch, rows: int) -> str:
     from torch.profiler import ProfilerActivity, profile
 
@@ -222,13 +231,14 @@ def _profile(agent, batch, rows: int) -> str:
     with profile(activities=acts, record_shapes=True) as prof:
         agent.train_step(batch)
     cuda = agent.device.type == "cuda"
-    key = "self_cuda_time_total" if cuda else "self_cpu_time_total"
+    key, total_key = PROFILE_KEYS[agent.device.type]
     what = f"fast-path ({agent.precision.name})"
-    lines = [f"phases of one {what} update (wall time inside each, ms):"]
+    inside = "GPU kernel time and host time" if cuda else "wall time"
+    lines = [f"phases of one {what} update ({inside} inside each, ms):"]
     for e in prof.key_averages():
         if e.key.startswith("mtd/"):
-            total = (e.device_time_total if cuda else e.cpu_time_total) / 1e3
-            lines.append(f"  {total:9.1f} ms  {e.key[4:]}")
+            host = f"  (host {e.cpu_time_total / 1e3:.1f} ms)" if cuda else ""
+            lines.append(f"  {getattr(e, total_key) / 1e3:9.1f} ms  {e.key[4:]}{host}")
     for title, group in (("by op", False), ("by op and input shapes", True)):
         events = sorted(prof.key_averages(group_by_input_shape=group),
                         key=lambda e: getattr(e, key), reverse=True)
@@ -264,6 +274,11 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.device == "cuda" or (args.device is None and torch.cuda.is_available()):
+        # the float32 baseline in IEEE float32: cuDNN convolutions default to TF32, which
+        # would make "fp32 eager" (and its nudged spread) partly 10-bit
+        torch.backends.cuda.matmul.allow_tf32 = False
+        torch.backends.cudnn.allow_tf32 = False
     from mtd.model import random_batch
 
     cfg = apply_overrides(load_config(args.config), args.set)
@@ -276,7 +291,8 @@ def main(argv: list[str] | None = None) -> int:
     fast = _agent(cfg, cfg.run.precision, args)
     print(f"fast path: precision {cfg.run.precision} -> {fast.precision.name} on "
           f"{fast.device}, channels_last {fast.precision.channels_last}, "
-          f"compile {cfg.run.compile}, numba vectors {_numba_vectors()}")
+          f"compile {cfg.run.compile}, numba vectors {_numba_vectors()}"
+          + (", fp32 without TF32" if fast.device.type == "cuda" else ""))
     if fast.precision.dtype is not None:
         print(_product_ceiling(fast.device, fast.precision.dtype), flush=True)
     agree = True

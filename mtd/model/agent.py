@@ -78,7 +78,9 @@ class Agent:
         if self.device.type == "cpu":
             keep_freed_memory()  # no page-fault churn for the big activations
         m = cfg.model
-        with torch.random.fork_rng(devices=[]):  # seeded init, global RNG untouched
+        # seeded init; the global CPU generator is restored after (torch.manual_seed also
+        # reseeds CUDA's, which nothing here draws from: the agent has its own generators)
+        with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             self.wm = WorldModel(cfg, num_tasks, num_actions, self.image_shape)
             self.actor = build_actor(cfg, num_tasks, num_actions)
@@ -132,7 +134,10 @@ class Agent:
         opt = self.optimizers[name]
         scaler = self.scalers[name] if self.scalers else None
         t = self._opt_steps.get(name)
-        if t is None:  # once per optimiser and process (a GPU sync), then counted here
+        if t is None or scaler is not None:
+            # once per optimiser and process (a GPU sync), then counted here; with loss
+            # scaling every time, since a step GradScaler skips (inf gradients) is not counted
+            # by the optimiser
             t = self.optimizer_steps(name)
         self._opt_steps[name] = t + 1
         for group in opt.param_groups:

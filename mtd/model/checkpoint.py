@@ -20,6 +20,7 @@ torn file. The optimiser hyper-parameters come from the config of the loading ag
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -198,11 +199,23 @@ def load(agent: "Agent", path) -> None:
         for k, s in agent.scalers.items():
             s.load_state_dict(_scaler_state(data["scaler"][k]))
     rng = data["rng"]
-    agent.generator.set_state(_tensor(rng["train"]))
+    train_state = _tensor(rng["train"])
+    if train_state.numel() == agent.generator.get_state().numel():
+        agent.generator.set_state(train_state)
+    else:  # saved on the other device type (CPU's Mersenne state, CUDA's Philox)
+        from mtd.model.agent import TRAIN_SEED_OFFSET
+
+        updates = int(data["meta"]["updates"])
+        agent.generator.manual_seed(agent.seed + TRAIN_SEED_OFFSET + updates)
+        warnings.warn(f"{path}: its training generator was saved on another device type "
+                      f"than this agent's ({agent.device.type}); reseeded from the seed and "
+                      "update count, so the run goes on but not bit for bit", RuntimeWarning,
+                      stacklevel=3)
     agent.act_generator.set_state(_tensor(rng["act"]))
     torch.set_rng_state(_tensor(rng["torch"]))
     n = rng["numpy"]
     np.random.set_state((n["name"], np.array(n["keys"]), n["pos"], n["has_gauss"], n["cached"]))
     if "cuda" in rng and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all([_tensor(s) for s in rng["cuda"]])
+        for i, state in enumerate(rng["cuda"][:torch.cuda.device_count()]):
+            torch.cuda.set_rng_state(_tensor(state), i)
     agent.updates = int(data["meta"]["updates"])

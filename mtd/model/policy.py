@@ -125,7 +125,10 @@ class Policy:
                 mod.eval()
             self.rssm.reset_split()
         self.generator = torch.Generator("cpu").manual_seed(seed + ACT_SEED_OFFSET)
-        self.precision = resolve_precision(cfg.run.precision, self.device, cfg.model)
+        # a CPU copy of a learner that runs fp16 on its GPU acts as ``auto`` does on this CPU
+        # (fp16 autocast is CUDA's; it was a ValueError in every env actor)
+        name = "auto" if cfg.run.precision == "fp16" else cfg.run.precision
+        self.precision = resolve_precision(name, self.device, cfg.model)
         self.state_mean = cfg.run.eval_state_mean
         if self.precision.dtype is not None:
             store_products_in(self.precision, self.encoder, self.rssm, self.actor)

@@ -111,6 +111,16 @@ class Precision:
 BF16_MIN_DETER = 256  # auto picks bf16 on CPU from this GRU size up
 
 
+def cuda_has_bf16() -> bool:
+    """Whether the current GPU does bf16 in hardware (Ampere and later). PyTorch's own check
+    counts emulation by default, which would put a T4 or V100 on slow emulated bf16 instead
+    of fp16 with loss scaling."""
+    try:
+        return torch.cuda.is_bf16_supported(including_emulation=False)
+    except TypeError:  # a PyTorch without the argument (before 2.3): no emulation counted
+        return torch.cuda.is_bf16_supported()
+
+
 def resolve_precision(name: str, device: torch.device, model=None) -> Precision:
     """Maps ``run.precision``, the device and (for ``auto`` on CPU) the model config
     (:class:`mtd.config.ModelConfig`, None: assume large) to a :class:`Precision`."""
@@ -118,7 +128,7 @@ def resolve_precision(name: str, device: torch.device, model=None) -> Precision:
         raise ValueError(f"unknown precision {name!r}; valid: auto, fp32, bf16, fp16")
     if name == "auto":
         if device.type == "cuda":
-            name = "bf16" if torch.cuda.is_bf16_supported() else "fp16"
+            name = "bf16" if cuda_has_bf16() else "fp16"
         elif (device.type == "cpu" and cpu_has_bf16()
               and (model is None or model.deter >= BF16_MIN_DETER)):
             name = "bf16"

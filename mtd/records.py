@@ -18,8 +18,9 @@ key                  shape, dtype         meaning at index s
 
 Optional keys (() int64 each): ``policy_version``, the learner version that collected the
 episode (the version the collector held when the episode finished: an episode that straddles
-a weights update, or the end of the random prefill, carries the later one); ``episode_key``, a random id the sender gives the episode so that a replay shard
-stores a retried send once (:meth:`mtd.replay.ReplayShard.add`).
+a weights update, or the end of the random prefill, carries the later one); ``episode_key``,
+a random id the sender gives the episode so that a replay shard stores a retried send once
+(:meth:`mtd.replay.ReplayShard.add`).
 
 The codec is msgpack with NumPy arrays as an ext type (dtype, shape, raw bytes) and a CRC32 of
 the body, so truncated or corrupt bytes are refused. There is no pickle anywhere.

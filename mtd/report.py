@@ -63,7 +63,7 @@ class RunData:
     def last_write_age_s(self) -> float:
         """Seconds since anything in the run directory's top level was last written. A live
         run's atomic writes make and rename temporary files meanwhile: an entry gone between
-        the listing and its ``stat`` is skipped (the file it was renamed to is listed)."""
+        the listing and its ``stat`` is skipped."""
         times = []
         for p in self.path.iterdir():
             try:

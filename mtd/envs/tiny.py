@@ -45,8 +45,9 @@ class TinyMultiTask(gym.Env):
             raise ValueError(f"num_tasks must be in [1, 8], got {num_tasks!r}")
         if int(length) < 1:
             raise ValueError(f"length must be a positive number of steps, got {length!r}")
-        if len(tuple(size)) != 2:
-            raise ValueError(f"size must be (width, height) in pixels, got {tuple(size)!r}")
+        size = tuple(size)
+        if len(size) != 2:
+            raise ValueError(f"size must be (width, height) in pixels, got {size!r}")
         if min(int(s) for s in size) // int(grid) < 5:
             raise ValueError(f"size {tuple(size)!r} is too small for a {grid}-cell room: each "
                              f"cell needs at least 5 pixels, i.e. size >= {5 * int(grid)}")

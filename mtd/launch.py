@@ -22,7 +22,6 @@ import os
 import socket
 import sys
 import time
-import warnings
 from pathlib import Path
 
 from mtd import runlog
@@ -118,15 +117,9 @@ def _check_resumed_replay(stored, cfg) -> None:
 
 def _same_strategy(given: str, stored: str) -> bool:
     """Two spellings of one strategy (``CPA`` and ``cpa``, ``PaFc+NaFc`` and ``NaFc+PaFc``)."""
-    from mtd.replay.taxonomy import parse_strategy, strategy_name
+    from mtd.report import canonical_strategy
 
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return (strategy_name(parse_strategy(given))
-                    == strategy_name(parse_strategy(stored)))
-    except ValueError:
-        return given == stored
+    return canonical_strategy(given) == canonical_strategy(stored)
 
 
 def prepare(args: argparse.Namespace) -> dict:

@@ -14,7 +14,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 TORCH_STAMP := $(VENV)/.torch-spec
 
-.PHONY: demo random-demo test gpu-wheels clean-venv FORCE
+.PHONY: demo random-demo test gpu-wheels peer-site peer-bench clean-venv FORCE
 
 # Rewritten only when TORCH_SPEC differs from the last install's, so a new spec reinstalls
 # (the stamp alone followed pyproject.toml, and an existing venv kept its torch).
@@ -47,6 +47,22 @@ gpu-wheels: $(STAMP)
 	$(PY) -m pip wheel --quiet --no-deps -w .whl $$($(PY) -m pip freeze | \
 	    grep -iE '^($(subst $() ,|,$(subst .,\.,$(GPU_WHEELS))))==')
 	ls .whl
+
+# The peer of issue 4's speed target, for `python -m mtd.bench peer` only (not a dependency of
+# the project): sheeprl 0.8.4 and the packages it imports that .venv lacks, pinned, into .peer/
+# with --no-deps, so that .venv (its CPU torch, numpy, gymnasium) stays as it is (~210 MB).
+PEER_PACKAGES := sheeprl==0.8.4 hydra-core==1.3.8 omegaconf==2.3.1 antlr4-python3-runtime==4.9.3 \
+    lightning==2.6.6 pytorch-lightning==2.6.6 lightning-utilities==0.15.3 torchmetrics==1.9.0 \
+    opencv-python-headless==5.1.0.95 python-dotenv==1.2.4 rich==15.0.0 markdown-it-py==4.3.0 \
+    mdurl==0.1.2
+peer-site: $(STAMP)
+	rm -rf .peer
+	$(PY) -m pip install --quiet --no-deps --target .peer $(PEER_PACKAGES)
+
+PEER_ARGS ?= --config paper --repeats 5
+peer-bench: $(STAMP)
+	test -d .peer || $(MAKE) peer-site
+	PYTHONPATH=.peer $(PY) -m mtd.bench peer $(PEER_ARGS)
 
 clean-venv:
 	rm -rf $(VENV)

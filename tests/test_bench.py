@@ -15,6 +15,11 @@ import pytest
      "--compile-ab compares against run.compile=true"),  # after minutes of checks, before
     ("learner", ["--config", "test", "--device", "tpu"], "--device 'tpu'"),
     ("training", ["--config", "tiny", "--strategy", "bogus"], "--strategy: unknown strategy"),
+    ("peer", ["--config", "test", "--repeats", "0"], "--repeats must be at least 1, got 0"),
+    ("peer", ["--config", "test", "--precisions", "64-true"], "invalid choice: '64-true'"),
+    ("peer", ["--config", "test", "--set", "model.encoder_kernels=[3,3,3,3]"],
+     "sheeprl's DreamerV2 has the kernels [4, 4, 4, 4] / [5, 5, 6, 6] only"),
+    ("peer", ["--config", "test", "--set", "run.device=cuda"], "runs on the CPU only"),
 ])
 def test_bad_numbers_are_usage_errors_before_any_work(capsys, module, argv, message):
     import importlib
@@ -42,3 +47,78 @@ def test_system_bench_reports_a_run_without_learned_episodes(monkeypatch, capsys
     assert system.main(["--skip", "fleet,act", "--run-steps", "600"]) == 0
     out = capsys.readouterr().out
     assert f"episodes' policy lag {shown}" in out, out
+
+
+def test_peer_bench_without_sheeprl_says_how_to_install_it(monkeypatch, capsys):
+    """sheeprl is not a dependency: without it the peer bench exits 2 naming the make target,
+    before building anything."""
+    import sys
+
+    from mtd.bench import peer
+
+    monkeypatch.setitem(sys.modules, "sheeprl", None)  # import sheeprl raises ImportError
+    assert peer.main(["--config", "test"]) == 2
+    captured = capsys.readouterr()
+    assert "needs sheeprl 0.8.4 importable" in captured.err
+    assert "make peer-site" in captured.err
+    assert "machine:" not in captured.out
+
+
+def test_peer_overrides_size_sheeprl_as_our_config():
+    from mtd.bench.peer import peer_overrides
+    from mtd.config import apply_overrides, load_config
+
+    cfg = apply_overrides(load_config("paper"), ["model.hidden=768", "replay.length=40"])
+    ov = peer_overrides(cfg, "bf16-mixed")
+    assert ov[0] == "exp=dreamer_v2_crafter" and "algo.mlp_keys.encoder=[]" in ov
+    for item in ("fabric.precision=bf16-mixed", "algo.compile.enabled=False",
+                 "algo.per_rank_batch_size=16", "algo.per_rank_sequence_length=40",
+                 "algo.horizon=15", "algo.gamma=0.999", "algo.lmbda=0.95",
+                 "algo.layer_norm=True", "algo.dense_units=400", "algo.mlp_layers=4",
+                 "algo.world_model.stochastic_size=32", "algo.world_model.discrete_size=32",
+                 "algo.world_model.recurrent_model.recurrent_state_size=1024",
+                 "algo.world_model.transition_model.hidden_size=768",
+                 "algo.world_model.representation_model.hidden_size=768",
+                 "algo.world_model.encoder.cnn_channels_multiplier=48",
+                 "algo.world_model.use_continues=True"):
+        assert item in ov, item
+    laptop = peer_overrides(load_config("laptop"), "32-true", compile_=True)
+    assert "algo.world_model.stochastic_size=16" in laptop
+    assert "algo.compile.enabled=True" in laptop
+    with pytest.raises(ValueError, match="peer precision 'fp32'; valid: 32-true"):
+        peer_overrides(cfg, "fp32")
+
+
+def test_peer_batch_is_our_batch_in_sheeprls_layout():
+    import numpy as np
+
+    from mtd.bench.peer import peer_batch
+    from mtd.model import random_batch
+
+    batch = random_batch(3, 7, 4, 5, (64, 64, 3), seed=1)
+    data = peer_batch(batch, 5)
+    assert data["rgb"].shape == (7, 3, 3, 64, 64) and data["rgb"].dtype.is_floating_point
+    assert np.array_equal(data["rgb"][2, 1].permute(1, 2, 0).numpy(),
+                          batch["image"][1, 2].astype(np.float32))  # time-major, CHW, 0..255
+    assert data["actions"].shape == (7, 3, 5)
+    assert np.array_equal(data["actions"].argmax(-1).numpy(), batch["action"].T)
+    assert data["actions"].sum(-1).eq(1).all()
+    for key in ("rewards", "terminated", "truncated", "is_first"):
+        assert data[key].shape == (7, 3, 1), key
+    assert np.array_equal(data["terminated"][..., 0].numpy(), 1 - batch["cont"].T)
+    assert np.array_equal(data["is_first"][..., 0].numpy(), batch["is_first"].T.astype(np.float32))
+    assert np.array_equal(data["rewards"][..., 0].numpy(), batch["reward"].T)
+    assert not data["truncated"].any()
+
+
+def test_peer_bench_counts_an_updates_products():
+    """The work line: torch's flop counter over one train_step, 2 m k n per product."""
+    import torch
+
+    from mtd.bench.peer import _counted_flops
+
+    class Fake:
+        def train_step(self, batch):
+            return batch @ batch.T  # (6 x 4) @ (4 x 6): 2 * 6 * 4 * 6
+
+    assert _counted_flops(Fake(), torch.ones(6, 4)) == 2 * 6 * 4 * 6

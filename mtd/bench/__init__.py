@@ -6,4 +6,4 @@ same process), since our machines are shared and noisy. Figures and the machine 
 are recorded in ``docs/benchmarks.md``.
 """
 
-BENCHMARKS = ("env", "replay", "learner", "system", "strategies", "training")
+BENCHMARKS = ("env", "replay", "learner", "system", "strategies", "training", "peer")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import os
 import platform
 import statistics
@@ -34,6 +35,17 @@ def machine() -> str:
     except Exception:  # torch missing or broken CUDA: report the CPU only
         pass
     return f"{model}, {os.cpu_count()} cores [{flags}]{gpu}, Python {platform.python_version()}"
+
+
+def parser(name: str, doc: str | None, config: str = "paper") -> argparse.ArgumentParser:
+    """The argument parser of ``python -m mtd.bench NAME`` with the options of the benchmarks
+    that build a model: ``--config`` (default ``config``) and ``--set KEY=VALUE ...``."""
+    p = argparse.ArgumentParser(prog=f"python -m mtd.bench {name}", description=doc,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default=config, help="preset name or YAML path")
+    p.add_argument("--set", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="config overrides (repeatable; several per --set too)")
+    return p
 
 
 def check_minimums(parser, args, **minimums: int) -> None:

@@ -32,14 +32,13 @@ Before that, the agreement of the two from the same initial weights:
 
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import time
 
 import torch
 
-from mtd.bench.common import check_minimums, machine
+from mtd.bench.common import check_minimums, machine, parser as bench_parser
 from mtd.config import apply_overrides, load_config
 from mtd.numba_target import FLAG
 
@@ -85,6 +84,25 @@ def _time(agents: dict, batch, repeats: dict, warmup: int) -> dict[str, list[flo
             if r < repeats[name]:
                 times[name].append(_step_time(agent, batch))
     return times
+
+
+def _table(results: dict[str, list[float]], load0: float) -> str:
+    """The timings of :func:`_time`, one line per agent, under the load average before."""
+    width = max(len(name) for name in results)
+    return "\n".join(
+        [f"seconds per full update (world model + actor + critic); 1-min load average "
+         f"{load0:.2f} before, {os.getloadavg()[0]:.2f} after:"]
+        + [f"  {name:{width}s} median {statistics.median(ts):7.3f} s  min {min(ts):7.3f} s  "
+           f"({len(ts)} runs: {', '.join(f'{t:.2f}' for t in ts)})"
+           for name, ts in results.items()])
+
+
+def _speedup(slow: list[float], fast: list[float]) -> str:
+    """How much faster ``fast`` ran than ``slow`` (interleaved timings of :func:`_time`)."""
+    pairs = [x / y for x, y in zip(slow, fast)]
+    return (f"{statistics.median(slow) / statistics.median(fast):.2f}x (medians), "
+            f"{min(slow) / min(fast):.2f}x (minima), {statistics.median(pairs):.2f}x "
+            f"(median of {len(pairs)} interleaved pairs)")
 
 
 def _nudge(agent, seed: int) -> None:
@@ -251,11 +269,7 @@ def _profile(agent, batch, rows: int) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m mtd.bench learner", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default="paper", help="preset name or YAML path")
-    p.add_argument("--set", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
-                   help="config overrides (repeatable; several per --set too)")
+    p = bench_parser("learner", __doc__)
     p.add_argument("--repeats", type=int, default=3, help="timed updates per mode (median)")
     p.add_argument("--fp32-repeats", type=int, default=None,
                    help="timed fp32 updates (default: --repeats)")
@@ -323,21 +337,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"first compiled update (compilation): {time.perf_counter() - t0:.1f} s")
     load0 = os.getloadavg()[0]
     results = _time(agents, batch, repeats, args.warmup)
-    print(f"seconds per full update (world model + actor + critic); 1-min load average "
-          f"{load0:.2f} before, {os.getloadavg()[0]:.2f} after:")
-    width = max(len(name) for name in results)
-    for name, ts in results.items():
-        print(f"  {name:{width}s} median {statistics.median(ts):7.3f} s  min {min(ts):7.3f} s  "
-              f"({len(ts)} runs: {', '.join(f'{t:.2f}' for t in ts)})")
+    print(_table(results, load0))
     for base_name, name, what in (("fp32 eager", "fast path", "the fast path"),
                                   ("fast path", "fast compiled", "compiling it")):
         if base_name in results and name in results:
-            a, b = results[base_name], results[name]
-            pairs = [x / y for x, y in zip(a, b)]
-            print(f"  speed-up of {what}: "
-                  f"{statistics.median(a) / statistics.median(b):.2f}x (medians), "
-                  f"{min(a) / min(b):.2f}x (minima), {statistics.median(pairs):.2f}x "
-                  f"(median of {len(pairs)} interleaved pairs)")
+            print(f"  speed-up of {what}: {_speedup(results[base_name], results[name])}")
     if args.profile:
         print(_profile(fast, batch, args.rows))
     return 0 if agree else 1

@@ -21,12 +21,11 @@ run" of the GPU check (``cluster/gpu-check.sh``); it runs on CPU too.
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import time
 
-from mtd.bench.common import check_minimums, machine
+from mtd.bench.common import check_minimums, machine, parser as bench_parser
 from mtd.config import apply_overrides, load_config
 
 
@@ -53,11 +52,7 @@ def _mean(rows: list[dict], key: str) -> float | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m mtd.bench training", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default="paper", help="preset name or YAML path")
-    p.add_argument("--set", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
-                   help="config overrides (repeatable; several per --set too)")
+    p = bench_parser("training", __doc__)
     p.add_argument("--device", default=None, help="cpu / cuda (default: run.device)")
     p.add_argument("--strategy", default="cpa", help="relabel strategy (default: cpa)")
     p.add_argument("--prefill", type=int, default=None,

@@ -122,3 +122,21 @@ def test_peer_bench_counts_an_updates_products():
             return batch @ batch.T  # (6 x 4) @ (4 x 6): 2 * 6 * 4 * 6
 
     assert _counted_flops(Fake(), torch.ones(6, 4)) == 2 * 6 * 4 * 6
+
+
+def test_peer_check_finds_a_network_the_updates_left_alone():
+    """Every parameter tensor of sheeprl's three networks must move: one frozen tensor (a
+    gradient that never reached it, an optimiser not stepped) names its network."""
+    import torch
+
+    from mtd.bench.peer import PeerAgent
+
+    peer = PeerAgent.__new__(PeerAgent)  # the check only, without sheeprl
+    peer.wm, peer.actor, peer.critic = (torch.nn.Linear(3, 2) for _ in range(3))
+    snap = peer.snapshot()
+    with torch.no_grad():
+        for net in (peer.wm, peer.actor, peer.critic):
+            for p in net.parameters():
+                p.add_(1e-4)  # an Adam step's size
+        peer.actor.bias.sub_(1e-4 - 1e-10)  # as weight decay alone would move it
+    assert peer.unmoved(snap) == ["actor"]

@@ -13,17 +13,27 @@ precisions:
   length, deterministic and hidden sizes, stochastic latents x classes, CNN depth, MLP layers x
   units, horizon, discount and lambda, LayerNorm; image only (``mlp_keys.encoder=[]``: the
   Crafter experiment also encodes the reward, our model does not), under each of
-  ``--precisions`` (Lightning Fabric's names, default ``32-true`` and ``bf16-mixed``), with
+  ``--precisions`` (Lightning Fabric's names: ``32-true`` and ``bf16-mixed``, the two the
+  issue names; ``bf16-true`` is left out, see :data:`PRECISIONS`), with
   ``algo.compile.enabled`` as ``--peer-compile`` says (off by default, as in sheeprl's
-  configs). Its metric aggregator is off (``aggregator=None``), its fastest setting;
+  configs). Its metric aggregator is off (``aggregator=None``), its fastest setting; its
+  optimisers are its own (PyTorch's default AdamW, ours is the fused one);
 * **ours**: :meth:`mtd.model.Agent.train_step` at ``run.precision=fp32`` ("ours fp32 eager",
-  as ``learner``) and at the config's own precision ("ours fast path"), on 22 tasks: ours does
-  more work per update than the peer (the task one-hot into the posterior, actor and critic;
-  the task head and its loss), which the parameter counts printed show.
+  as ``learner``) and at the config's own precision ("ours fast path"), on 22 tasks: ours also
+  feeds the task one-hot to the posterior, actor and critic and trains the task head.
 
-Both see the same synthetic batch (:func:`mtd.model.random_batch`, 17 actions, 64x64 images),
-converted to sheeprl's layout (time-major, channels first, one-hot actions). The ratios printed
-are ours against each peer precision, by medians, minima and the median of interleaved rounds.
+Both see the same synthetic batch (:func:`mtd.model.random_batch`, 17 actions, 64x64 images,
+no padding, and every step unmasked and non-terminal, so that ours imagines from all B x L
+states as sheeprl does; ``learner``'s batch masks 45 of the paper preset's 800), converted to
+sheeprl's layout (time-major, channels first, one-hot actions). Before timing, one update of
+each float32 agent runs under ``torch.utils.flop_counter`` (the work, the same at every
+precision); after timing, every parameter tensor of sheeprl's world model, actor and critic
+must have moved (exit 1 otherwise). The ratios printed are ours against each peer precision,
+by medians, minima and the median of interleaved pairs.
+
+One process for all: building our agent sets glibc's allocator to keep freed memory
+(:func:`mtd.model.precision.keep_freed_memory`), which spares sheeprl's update its page
+faults too, so sheeprl runs faster here than on its own and the ratios are conservative.
 
 sheeprl is not a dependency of this project (it pulls Lightning, Hydra, OpenCV and more):
 ``make peer-site`` installs it and those packages into ``.peer/`` without touching ``.venv``,
@@ -45,7 +55,11 @@ from mtd.bench.learner import _agent, _product_ceiling, _speedup, _table, _time
 from mtd.config import apply_overrides, load_config
 
 PEER_VERSION = "0.8.4"  # the version issue 4 names
-PRECISIONS = ("32-true", "bf16-mixed", "16-mixed", "bf16-true")  # Fabric's, those that make sense
+# Fabric's precisions that train on a CPU: "16-mixed" falls back to bf16-mixed there (with a
+# warning, so a row under that name would be mislabelled), and "bf16-true" keeps bf16 weights
+# that Adam's ~1e-4 steps mostly do not move (the check after timing finds tensors unchanged)
+PRECISIONS = ("32-true", "bf16-mixed")
+MOVED = 1e-7  # an Adam step moves weights by ~lr (1e-4); weight decay alone by ~1e-10
 DREAMERV2_KERNELS = ((4, 4, 4, 4), (5, 5, 6, 6))  # sheeprl's CNNs have DreamerV2's kernels only
 INSTALL_HINT = ("`make peer-site` installs sheeprl 0.8.4 and its packages into .peer/; then "
                 "`make peer-bench`, or PYTHONPATH=.peer .venv/bin/python -m mtd.bench peer")
@@ -140,14 +154,28 @@ class PeerAgent:
         return (sum(p.numel() for p in self.wm.parameters()),
                 sum(p.numel() for p in self.actor.parameters()))
 
-    def fingerprint(self) -> list[float]:
-        """One number per network (world model, actor, critic) that any optimiser step moves."""
+    def snapshot(self) -> dict[str, list[torch.Tensor]]:
+        """A copy of every parameter of the world model, actor and critic."""
+        return {name: [p.detach().clone() for p in net.parameters()]
+                for name, net in self.nets().items()}
+
+    def nets(self) -> dict[str, torch.nn.Module]:
+        return {"world model": self.wm, "actor": self.actor, "critic": self.critic}
+
+    def unmoved(self, snapshot: dict[str, list[torch.Tensor]]) -> list[str]:
+        """The networks with a parameter tensor that the updates since ``snapshot`` moved by
+        less than :data:`MOVED` anywhere (an optimiser that skipped it: its gradient never
+        reached it, or it was not stepped)."""
+        out = []
         with torch.no_grad():
-            return [float(sum(p.double().abs().sum() for p in net.parameters()))
-                    for net in (self.wm, self.actor, self.critic)]
+            for name, net in self.nets().items():
+                if any(float((p.float() - q.float()).abs().max()) < MOVED
+                       for p, q in zip(net.parameters(), snapshot[name])):
+                    out.append(name)
+        return out
 
     def train_step(self, _batch=None) -> None:
-        data = {k: v.clone() for k, v in self.data.items()}  # train() writes is_first[0]
+        data = dict(self.data, is_first=self.data["is_first"].clone())  # train() writes it
         self._train(self.fabric, self.wm, self.actor, self.critic, self.target, *self.opts,
                     data, None, self.cfg, self.actions)
 
@@ -208,7 +236,9 @@ def main(argv: list[str] | None = None) -> int:
 
     args.device = "cpu"  # for learner._agent
     B, L = cfg.replay.batch, cfg.replay.length
-    batch = random_batch(B, L, args.tasks, args.actions, (64, 64, 3), seed=0)
+    batch = random_batch(B, L, args.tasks, args.actions, (64, 64, 3), seed=0, padding=False)
+    for key in ("mask", "valid", "cont"):  # no terminal or masked step: ours imagines from all
+        batch[key] = np.ones_like(batch[key])  # B x L states, as sheeprl always does
     data = peer_batch(batch, args.actions)
     print(f"machine: {machine()}; torch {torch.__version__}, {torch.get_num_threads()} threads")
     print(f"config {args.config}: batch {B} x {L}, deter {cfg.model.deter}, "
@@ -239,16 +269,15 @@ def main(argv: list[str] | None = None) -> int:
     if flops:
         print("work per update (torch.utils.flop_counter, float32 agents): " + ", ".join(
             f"{name.split()[0]} {n / 1e12:.3f} TFLOP" for name, n in flops.items()), flush=True)
-    before = {name: agent.fingerprint() for name, agent in agents.items()
+    before = {name: agent.snapshot() for name, agent in agents.items()
               if isinstance(agent, PeerAgent)}
     load0 = os.getloadavg()[0]
     results = _time(agents, batch, {name: args.repeats for name in agents}, args.warmup)
-    for name, was in before.items():  # a timed update that trains nothing would flatter it
-        now = agents[name].fingerprint()
-        stuck = [net for net, a, b in zip(("world model", "actor", "critic"), was, now) if a == b]
+    for name, snapshot in before.items():  # a timed update that trains less would flatter it
+        stuck = agents[name].unmoved(snapshot)
         if stuck:
-            print(f"error: {name}'s updates left its {', '.join(stuck)} unchanged",
-                  file=sys.stderr)
+            print(f"error: {name}'s updates left a parameter of its {', '.join(stuck)} "
+                  f"unchanged", file=sys.stderr)
             return 1
     print(_table(results, load0))
     peers = [name for name in results if name.startswith("sheeprl")]

@@ -582,6 +582,19 @@ def test_an_actor_whose_constructor_raised_is_named_by_its_error():
     assert _first_line(ValueError("two\nlines")) == "ValueError: two lines"
 
 
+def test_policy_lag_leaves_out_random_and_discarded_versions():
+    """Episodes of the random prefill (version 0) have no lag, and after a learner restored
+    from an older checkpoint (now at version 10) an episode of the dead learner's version 12
+    has none either: it read -2 until the sixteenth session."""
+    import numpy as np
+
+    from mtd.runtime.actors import policy_lags
+
+    assert policy_lags([0, 4, 10, 12], 10).tolist() == [6, 0]
+    assert policy_lags(np.array([[0, 3], [12, 9]]), 10).tolist() == [7, 1]  # replayed rows
+    assert policy_lags([0, 5], 0).tolist() == []
+
+
 def test_repeated_sigterms_keep_the_clean_stop_and_a_second_ctrl_c_exits():
     """ray job stop signals a sweep job's whole process tree, then the sweep passes SIGTERM on:
     a run gets two and must still checkpoint; only a second Ctrl-C means 'now'."""

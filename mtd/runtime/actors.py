@@ -56,6 +56,17 @@ def actor_seeds(seed: int, index: int, segment: int, nonce: int, envs: int) -> l
     return [int(v) for v in state.generate_state(envs + 1)]
 
 
+def policy_lags(versions, version: int) -> np.ndarray:
+    """Policy lag, ``version`` minus each of ``versions`` (the learner versions episodes were
+    collected with), of those collected with learned weights. Left out: version 0 (the random
+    prefill, the initial weights), and a version above ``version``, which only a learner
+    restored from an older checkpoint sees: that episode came from the dead learner's
+    discarded updates, and its lag would read negative. The learner's lag of replayed rows,
+    the driver's of finished episodes and ``summary.json``'s all follow this rule."""
+    versions = np.asarray(versions, dtype=np.int64)
+    return version - versions[(versions > 0) & (versions <= version)]
+
+
 class EnvActor:
     """Steps ``run.envs_per_actor`` envs with a CPU policy copy and streams episodes to replay.
 
@@ -428,10 +439,9 @@ class Learner:
             self.train_s += time.perf_counter() - t1
             updates = self.agent.updates
             if "policy_version" in batch:
-                # version 0: random prefill / initial weights, not a learned policy's lag
-                known = batch["policy_version"] > 0
-                if known.any():
-                    lags.append(float(np.mean(updates - batch["policy_version"][known])))
+                lag = policy_lags(batch["policy_version"], updates)
+                if len(lag):
+                    lags.append(float(np.mean(lag)))
             if updates % run.broadcast_every == 0 or updates == 1:
                 self.publish()
             if updates % run.checkpoint_every == 0:

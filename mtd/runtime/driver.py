@@ -31,7 +31,7 @@ import ray
 from mtd import runlog
 from mtd.atomic import make_dirs
 from mtd.config import Config, config_to_dict
-from mtd.runtime.actors import EnvActor, EvalActor, Learner, ShardActor
+from mtd.runtime.actors import EnvActor, EvalActor, Learner, ShardActor, policy_lags
 from mtd.runtime.coordinator import Coordinator
 
 STATE = "state.json"
@@ -284,10 +284,10 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
                             ray.get(run.coordinator.stop.remote())
                 status = ray.get(run.coordinator.status.remote())
                 lines = record(ray.get(run.coordinator.drain_episodes.remote()))
-                for line in lines:  # policy lag of episodes collected with learned weights
-                    if line.get("policy_version", 0) > 0:
-                        lag[0] += status["version"] - line["policy_version"]
-                        lag[1] += 1
+                versions = [line.get("policy_version", 0) for line in lines]
+                for value in policy_lags(versions, status["version"]):
+                    lag[0] += float(value)
+                    lag[1] += 1
                 now = time.perf_counter()
                 if now - last[0] >= 1.0:
                     fps = (status["env_steps"] - last[1]) / (now - last[0])
@@ -389,9 +389,8 @@ def _write_scalars(writer, run: Run, status: dict, scalars: dict, fps: float, li
     writer.add_scalar("run/updates", status["updates"], step)
     writer.add_scalar("run/train_ratio_achieved", status["ratio"], step)
     writer.add_scalar("run/train_ratio_target", status["target_ratio"], step)
-    lag = [status["version"] - line["policy_version"] for line in lines
-           if line.get("policy_version", 0) > 0]  # as summary.json: learned weights only
-    if lag:
+    lag = policy_lags([line.get("policy_version", 0) for line in lines], status["version"])
+    if len(lag):  # as summary.json
         writer.add_scalar("run/policy_lag_episodes", float(np.mean(lag)), step)
     learner = status.get("learner") or {}
     for key in ("policy_lag", "wait_fraction", "updates_per_s"):

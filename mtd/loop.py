@@ -123,13 +123,17 @@ def train(cfg: Config, strategy, steps: int, seed: int = 0, agent=None,
     Steps are counted in whole batched steps (``run.envs_per_actor`` env steps each), so
     ``steps`` and ``replay.prefill`` round up to a multiple of it. After the prefill the
     loop keeps ``(env_steps - prefill) // train_every`` updates done; until the first
-    episode has finished there is nothing to sample, and the updates owed by then run at once.
+    episode has finished there is nothing to sample, and while no window of replay has a
+    candidate task of ``strategy`` (e.g. ``fc`` before any task was completed) none can be
+    drawn: the loop goes on collecting, and the updates owed by then run at once, as the
+    Ray learner waits for the same reason.
 
     ``agent`` (default: a new one from ``seed``) may be one trained before: it goes on from its
     own counters, but the loop's replay is new, so the random prefill and the update
-    schedule start again. Episodes are stamped with ``agent.updates`` when they finish.
+    schedule start again. Episodes are stamped with ``agent.updates`` when they finish, 0
+    during the random prefill (the version of random actions, as the Ray runtime stamps it).
     """
-    from mtd.replay import ReplayShard, parse_strategy
+    from mtd.replay import NoCandidateError, ReplayShard, parse_strategy
 
     if steps <= 0:
         raise ValueError(f"steps must be positive, got {steps}")
@@ -144,6 +148,8 @@ def train(cfg: Config, strategy, steps: int, seed: int = 0, agent=None,
     prefill, every = cfg.replay.prefill, cfg.run.train_every
     while collector.steps < steps:
         acting = collector.steps >= prefill
+        if acting:  # a resumed agent's episodes carry its count before its first update too
+            collector.policy_version = agent.updates
         finished = collector.step(agent.policy if acting else None)
         for item in finished:
             shard.add(item.record)
@@ -152,8 +158,11 @@ def train(cfg: Config, strategy, steps: int, seed: int = 0, agent=None,
                 on_episode(item, collector.steps)
         if collector.steps >= prefill and shard.num_episodes:
             while result.updates < (collector.steps - prefill) // every:
-                batch = shard.sample(cfg.replay.batch, cfg.replay.length, strategy,
-                                     prioritize_ends=cfg.replay.prioritize_ends)
+                try:
+                    batch = shard.sample(cfg.replay.batch, cfg.replay.length, strategy,
+                                         prioritize_ends=cfg.replay.prioritize_ends)
+                except NoCandidateError:  # collect on; the owed updates run later
+                    break
                 result.last_metrics = agent.train_step(batch)
                 result.updates += 1
                 collector.policy_version = agent.updates  # as get_weights() stamps it

@@ -52,3 +52,44 @@ def test_episodes_are_stamped_with_the_agents_update_count():
     assert stub.updates == 100 + result.updates and result.updates > 50
     assert stamps and stamps == sorted(stamps) and stamps[-1] > 100
     assert set(stamps) <= {0} | set(range(100, stub.updates + 1))
+
+
+def test_a_resumed_agents_episodes_carry_its_count_before_its_first_new_update():
+    """No prefill and updates owed only after 1000 steps: every episode is the agent's own,
+    stamped 100 (it read 0, the random prefill's version, until the sixteenth session)."""
+    cfg = load_config("tiny", ["replay.prefill=0", "run.train_every=1000", "replay.batch=2",
+                               "replay.length=4"])
+    stamps = []
+    stub = StubAgent(updates=100)
+    _, result = train(cfg, "cpa", 200, seed=0, agent=stub,
+                      on_episode=lambda item, step: stamps.append(
+                          int(item.record["policy_version"])))
+    assert result.updates == 0 and stub.acted == result.env_steps
+    assert stamps and set(stamps) == {100}
+
+
+def test_updates_wait_for_a_window_with_a_candidate_task():
+    """Future Completed has no candidate until some task is completed: the loop collects on
+    and runs the owed updates once one is (it raised NoCandidateError until the sixteenth
+    session; the Ray learner waited)."""
+    from mtd.replay import ReplayShard
+
+    cfg = load_config("tiny", ["replay.prefill=8", "run.train_every=2", "run.envs_per_actor=2",
+                               "replay.batch=2", "replay.length=4"])
+    shard_sample = ReplayShard.sample
+    refused = []
+
+    def sample(self, *args, **kwargs):
+        if len(refused) < 5:  # as a replay without a completed task answers
+            from mtd.replay import NoCandidateError
+
+            refused.append(self.num_episodes)
+            raise NoCandidateError("no candidate task at any window start")
+        return shard_sample(self, *args, **kwargs)
+
+    stub = StubAgent()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(ReplayShard, "sample", sample)
+        _, result = train(cfg, "fc", 200, seed=0, agent=stub)
+    assert len(refused) == 5
+    assert result.updates == stub.updates == (result.env_steps - 8) // 2  # all caught up

@@ -40,15 +40,21 @@ def test_prefill_and_update_schedule(prefill, every, steps, envs):
     assert result.updates == stub.updates == (result.env_steps - prefill) // every
 
 
+def _stamps(cfg, steps: int, stub: StubAgent):
+    """Trains ``stub`` for ``steps``; returns the result and the finished episodes' versions."""
+    stamps = []
+    _, result = train(cfg, "cpa", steps, seed=0, agent=stub,
+                      on_episode=lambda item, step: stamps.append(
+                          int(item.record["policy_version"])))
+    return result, stamps
+
+
 def test_episodes_are_stamped_with_the_agents_update_count():
     """As get_weights() stamps weights: an agent trained before goes on from its count."""
     cfg = load_config("tiny", ["replay.prefill=20", "run.train_every=2", "replay.batch=2",
                                "replay.length=4"])
-    stamps = []
     stub = StubAgent(updates=100)
-    _, result = train(cfg, "cpa", 300, seed=0, agent=stub,
-                      on_episode=lambda item, step: stamps.append(
-                          int(item.record["policy_version"])))
+    result, stamps = _stamps(cfg, 300, stub)
     assert stub.updates == 100 + result.updates and result.updates > 50
     assert stamps and stamps == sorted(stamps) and stamps[-1] > 100
     assert set(stamps) <= {0} | set(range(100, stub.updates + 1))
@@ -59,11 +65,8 @@ def test_a_resumed_agents_episodes_carry_its_count_before_its_first_new_update()
     stamped 100 (it read 0, the random prefill's version, until the sixteenth session)."""
     cfg = load_config("tiny", ["replay.prefill=0", "run.train_every=1000", "replay.batch=2",
                                "replay.length=4"])
-    stamps = []
     stub = StubAgent(updates=100)
-    _, result = train(cfg, "cpa", 200, seed=0, agent=stub,
-                      on_episode=lambda item, step: stamps.append(
-                          int(item.record["policy_version"])))
+    result, stamps = _stamps(cfg, 200, stub)
     assert result.updates == 0 and stub.acted == result.env_steps
     assert stamps and set(stamps) == {100}
 

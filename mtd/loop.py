@@ -148,7 +148,7 @@ def train(cfg: Config, strategy, steps: int, seed: int = 0, agent=None,
     prefill, every = cfg.replay.prefill, cfg.run.train_every
     while collector.steps < steps:
         acting = collector.steps >= prefill
-        if acting:  # a resumed agent's episodes carry its count before its first update too
+        if acting:  # as get_weights() stamps weights; a resumed agent's from its first step
             collector.policy_version = agent.updates
         finished = collector.step(agent.policy if acting else None)
         for item in finished:
@@ -165,7 +165,6 @@ def train(cfg: Config, strategy, steps: int, seed: int = 0, agent=None,
                     break
                 result.last_metrics = agent.train_step(batch)
                 result.updates += 1
-                collector.policy_version = agent.updates  # as get_weights() stamps it
                 if on_update:
                     on_update(result.updates, result.last_metrics)
     result.env_steps = collector.steps

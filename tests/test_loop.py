@@ -71,11 +71,11 @@ def test_a_resumed_agents_episodes_carry_its_count_before_its_first_new_update()
     assert stamps and set(stamps) == {100}
 
 
-def test_updates_wait_for_a_window_with_a_candidate_task():
+def test_updates_wait_for_a_window_with_a_candidate_task(monkeypatch):
     """Future Completed has no candidate until some task is completed: the loop collects on
     and runs the owed updates once one is (it raised NoCandidateError until the sixteenth
     session; the Ray learner waited)."""
-    from mtd.replay import ReplayShard
+    from mtd.replay import NoCandidateError, ReplayShard
 
     cfg = load_config("tiny", ["replay.prefill=8", "run.train_every=2", "run.envs_per_actor=2",
                                "replay.batch=2", "replay.length=4"])
@@ -84,15 +84,12 @@ def test_updates_wait_for_a_window_with_a_candidate_task():
 
     def sample(self, *args, **kwargs):
         if len(refused) < 5:  # as a replay without a completed task answers
-            from mtd.replay import NoCandidateError
-
             refused.append(self.num_episodes)
             raise NoCandidateError("no candidate task at any window start")
         return shard_sample(self, *args, **kwargs)
 
+    monkeypatch.setattr(ReplayShard, "sample", sample)
     stub = StubAgent()
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(ReplayShard, "sample", sample)
-        _, result = train(cfg, "fc", 200, seed=0, agent=stub)
+    _, result = train(cfg, "fc", 200, seed=0, agent=stub)
     assert len(refused) == 5
     assert result.updates == stub.updates == (result.env_steps - 8) // 2  # all caught up

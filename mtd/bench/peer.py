@@ -79,7 +79,7 @@ def peer_overrides(cfg, precision: str, compile_: bool = False) -> list[str]:
     wm = "algo.world_model"
     return [
         "exp=dreamer_v2_crafter", "algo.mlp_keys.encoder=[]", "metric.log_level=0",
-        f"fabric.precision={precision}", "fabric.accelerator=cpu",
+        f"fabric.precision={precision}",
         f"algo.compile.enabled={bool(compile_)}",
         f"algo.per_rank_batch_size={cfg.replay.batch}",
         f"algo.per_rank_sequence_length={cfg.replay.length}",
@@ -150,7 +150,8 @@ class PeerAgent:
             build_optimizer(cfg.algo.critic.optimizer, self.critic.parameters()))
         self.cfg, self.data, self.actions, self._train = cfg, data, (num_actions,), train
 
-    def parameters(self) -> tuple[int, int]:
+    def counts(self) -> tuple[int, int]:
+        """Parameters of the world model and of the actor."""
         return (sum(p.numel() for p in self.wm.parameters()),
                 sum(p.numel() for p in self.actor.parameters()))
 
@@ -223,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
                      for prec in dict.fromkeys(args.precisions)}
     except ValueError as exc:
         p.error(str(exc))
-    if cfg.run.device != "cpu" and cfg.run.device != "auto":
+    if cfg.run.device not in ("cpu", "auto"):
         p.error(f"run.device {cfg.run.device!r}: the peer benchmark runs on the CPU only")
     version = _import_peer()
     if version is None:
@@ -248,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     for prec, ov in overrides.items():
         torch.manual_seed(0)
         agents[f"sheeprl {prec}"] = PeerAgent(ov, data, args.actions)
-    wm_n, actor_n = next(iter(agents.values())).parameters()
+    wm_n, actor_n = next(iter(agents.values())).counts()
     print(f"peer: sheeprl {version} DreamerV2 (exp=dreamer_v2_crafter at these sizes, image "
           f"only, compile {args.peer_compile}): world model {wm_n:,} parameters, actor "
           f"{actor_n:,}" + ("" if version == PEER_VERSION else

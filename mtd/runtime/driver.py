@@ -284,17 +284,17 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
                             ray.get(run.coordinator.stop.remote())
                 status = ray.get(run.coordinator.status.remote())
                 lines = record(ray.get(run.coordinator.drain_episodes.remote()))
-                versions = [line.get("policy_version", 0) for line in lines]
-                for value in policy_lags(versions, status["version"]):
-                    lag[0] += float(value)
-                    lag[1] += 1
+                lags = policy_lags([line.get("policy_version", 0) for line in lines],
+                                   status["version"])
+                lag[0] += float(lags.sum())
+                lag[1] += len(lags)
                 now = time.perf_counter()
                 if now - last[0] >= 1.0:
                     fps = (status["env_steps"] - last[1]) / (now - last[0])
                     last = (now, status["env_steps"])
                 scalars = tracker.scalars()
                 if lines:
-                    _write_scalars(writer, run, status, scalars, fps, lines)
+                    _write_scalars(writer, run, status, scalars, fps, lags)
                 if len(eval_tracker) > eval_seen:
                     eval_seen = len(eval_tracker)
                     for key, value in eval_tracker.scalars().items():
@@ -381,7 +381,7 @@ def _sum_dicts(dicts) -> dict:
     return out
 
 
-def _write_scalars(writer, run: Run, status: dict, scalars: dict, fps: float, lines) -> None:
+def _write_scalars(writer, run: Run, status: dict, scalars: dict, fps: float, lags) -> None:
     step = status["env_steps"]
     for key, value in scalars.items():
         writer.add_scalar(key, value, step)
@@ -389,9 +389,8 @@ def _write_scalars(writer, run: Run, status: dict, scalars: dict, fps: float, li
     writer.add_scalar("run/updates", status["updates"], step)
     writer.add_scalar("run/train_ratio_achieved", status["ratio"], step)
     writer.add_scalar("run/train_ratio_target", status["target_ratio"], step)
-    lag = policy_lags([line.get("policy_version", 0) for line in lines], status["version"])
-    if len(lag):  # as summary.json
-        writer.add_scalar("run/policy_lag_episodes", float(np.mean(lag)), step)
+    if len(lags):  # this round's finished episodes, by the rule of summary.json's mean
+        writer.add_scalar("run/policy_lag_episodes", float(np.mean(lags)), step)
     learner = status.get("learner") or {}
     for key in ("policy_lag", "wait_fraction", "updates_per_s"):
         if key in learner:

@@ -20,6 +20,19 @@ import pytest
     ("peer", ["--config", "test", "--set", "model.encoder_kernels=[3,3,3,3]"],
      "sheeprl's DreamerV2 has the kernels [4, 4, 4, 4] / [5, 5, 6, 6] only"),
     ("peer", ["--config", "test", "--set", "run.device=cuda"], "runs on the CPU only"),
+    # a bad preset or key reads as mtd.launch says it, not as a ConfigError traceback
+    ("training", ["--config", "nope"], "unknown config 'nope': give a preset name"),
+    ("learner", ["--config", "test", "--set", "replay.bach=2"],
+     "unknown config key 'replay.bach'; did you mean replay.batch"),
+    ("peer", ["--config", "nope"], "unknown config 'nope'"),
+    ("strategies", ["--strategies", "nr,bogus"], "--strategies: unknown strategy 'bogus'"),
+    ("strategies", ["--strategies", ","], "--strategies ',' names no strategy"),
+    ("strategies", ["--set", "model.deter=x"], "config key 'model.deter' expects int"),
+    ("system", ["--seconds", "0"], "--seconds must be at least 1, got 0.0"),  # divided by it
+    ("system", ["--skip", "fleet,bogus"], "--skip: unknown part 'bogus'; the parts are fleet"),
+    ("system", ["--act-envs", "8,x"], "--act-envs '8,x': give a comma list"),
+    ("system", ["--skip", "fleet,act", "--run-config", "nope"], "unknown config 'nope'"),
+    ("replay", ["--persist-steps", "-1"], "--persist-steps must be at least 0, got -1"),
 ])
 def test_bad_numbers_are_usage_errors_before_any_work(capsys, module, argv, message):
     import importlib
@@ -31,6 +44,22 @@ def test_bad_numbers_are_usage_errors_before_any_work(capsys, module, argv, mess
     captured = capsys.readouterr()
     assert message in captured.err, captured.err
     assert "machine:" not in captured.out  # nothing was measured (each prints it first)
+
+
+@pytest.mark.parametrize("module", ["env", "replay", "learner", "system", "strategies",
+                                    "training", "peer"])
+def test_every_bench_help_shows_the_defaults(capsys, module):
+    """A bare ``python -m mtd.bench training`` runs the paper-size model: --help says so."""
+    import importlib
+
+    with pytest.raises(SystemExit) as exit_info:
+        importlib.import_module(f"mtd.bench.{module}").main(["--help"])
+    assert exit_info.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "(default: " in out
+    if module in ("learner", "training", "peer"):
+        assert "--config CONFIG preset name or YAML path (default: paper)" in out
+    assert "(default: None)" not in out and "(default: False)" not in out
 
 
 @pytest.mark.parametrize("lag,shown", [(None, "no episode with learned weights"),

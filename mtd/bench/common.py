@@ -37,15 +37,45 @@ def machine() -> str:
     return f"{model}, {os.cpu_count()} cores [{flags}]{gpu}, Python {platform.python_version()}"
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The module docstring as written, and each option's default after its help, unless the
+    help already says it or there is none to say (a flag, an empty list, ``None``)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if (not action.option_strings or "default" in text
+                or action.default is None or action.default is False
+                or action.default in ([], "", argparse.SUPPRESS)):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+def argparser(name: str, doc: str | None) -> argparse.ArgumentParser:
+    """The argument parser of ``python -m mtd.bench NAME``."""
+    return argparse.ArgumentParser(prog=f"python -m mtd.bench {name}", description=doc,
+                                   formatter_class=HelpFormatter)
+
+
 def parser(name: str, doc: str | None, config: str = "paper") -> argparse.ArgumentParser:
-    """The argument parser of ``python -m mtd.bench NAME`` with the options of the benchmarks
-    that build a model: ``--config`` (default ``config``) and ``--set KEY=VALUE ...``."""
-    p = argparse.ArgumentParser(prog=f"python -m mtd.bench {name}", description=doc,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    """:func:`argparser` with the options of the benchmarks that build a model: ``--config``
+    (default ``config``) and ``--set KEY=VALUE ...``; :func:`config` loads them."""
+    p = argparser(name, doc)
     p.add_argument("--config", default=config, help="preset name or YAML path")
     p.add_argument("--set", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
                    help="config overrides (repeatable; several per --set too)")
     return p
+
+
+def config(parser: argparse.ArgumentParser, name: str, overrides=()):
+    """The config ``name`` with ``overrides``, or ``parser.error`` (usage, exit 2) naming what
+    is wrong, as ``mtd.launch`` says it: an unknown preset or key (with close matches), a
+    wrongly typed value, a bad YAML file."""
+    from mtd.config import ConfigError, apply_overrides, load_config
+
+    try:
+        return apply_overrides(load_config(name), overrides)
+    except ConfigError as exc:
+        parser.error(str(exc))
 
 
 def check_minimums(parser, args, **minimums: int) -> None:

@@ -10,7 +10,6 @@ generator in pure Python). Targets: overhead <= 5 %, numba reset >= 4x cheaper.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -21,7 +20,7 @@ import time
 import crafter
 import numpy as np
 
-from mtd.bench.common import check_minimums, machine
+from mtd.bench.common import argparser, check_minimums, machine
 from mtd.envs import MultiTaskCrafter
 
 
@@ -85,11 +84,12 @@ def reset_seconds_subprocess(resets: int, disable_numba: bool) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mtd.bench env", description=__doc__)
-    parser.add_argument("--steps", type=int, default=20000)
-    parser.add_argument("--block", type=int, default=500)
-    parser.add_argument("--resets", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=0)
+    parser = argparser("env", __doc__)
+    parser.add_argument("--steps", type=int, default=20000, help="env steps timed for each of the plain and wrapped env")
+    parser.add_argument("--block", type=int, default=500,
+                        help="steps per timed block (plain and wrapped envs alternate)")
+    parser.add_argument("--resets", type=int, default=10, help="resets timed (median)")
+    parser.add_argument("--seed", type=int, default=0, help="the envs' seed")
     args = parser.parse_args(argv)
     check_minimums(parser, args, steps=1, block=1, resets=1)
     print(f"machine: {machine()}")

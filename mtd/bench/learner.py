@@ -38,8 +38,9 @@ import time
 
 import torch
 
-from mtd.bench.common import check_minimums, machine, parser as bench_parser
-from mtd.config import apply_overrides, load_config
+from mtd.bench.common import (check_minimums, config as bench_config, machine,
+                              parser as bench_parser)
+from mtd.config import apply_overrides
 from mtd.numba_target import FLAG
 
 NUDGE = 2.0 ** -9  # half of bf16's relative rounding step (8 significand bits)
@@ -273,10 +274,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=3, help="timed updates per mode (median)")
     p.add_argument("--fp32-repeats", type=int, default=None,
                    help="timed fp32 updates (default: --repeats)")
-    p.add_argument("--warmup", type=int, default=1)
+    p.add_argument("--warmup", type=int, default=1, help="untimed updates first")
     p.add_argument("--threads", type=int, default=2, help="torch threads (0: leave as is)")
-    p.add_argument("--tasks", type=int, default=22)
-    p.add_argument("--actions", type=int, default=17)
+    p.add_argument("--tasks", type=int, default=22, help="tasks K of the synthetic batch")
+    p.add_argument("--actions", type=int, default=17, help="actions of the synthetic batch")
     p.add_argument("--device", default=None, help="cpu / cuda (default: run.device)")
     p.add_argument("--skip-fp32", action="store_true", help="time the fast path only")
     p.add_argument("--compile-ab", action="store_true",
@@ -302,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
         torch.backends.cudnn.allow_tf32 = False
     from mtd.model import random_batch
 
-    cfg = apply_overrides(load_config(args.config), args.set)
+    cfg = bench_config(p, args.config, args.set)
     if args.compile_ab and cfg.run.compile:  # before minutes of agreement checks
         p.error("--compile-ab compares against run.compile=true: leave run.compile false")
     B, L = cfg.replay.batch, cfg.replay.length

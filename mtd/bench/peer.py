@@ -50,9 +50,9 @@ import sys
 import numpy as np
 import torch
 
-from mtd.bench.common import check_minimums, machine, parser as bench_parser
+from mtd.bench.common import (check_minimums, config as bench_config, machine,
+                              parser as bench_parser)
 from mtd.bench.learner import _agent, _product_ceiling, _speedup, _table, _time
-from mtd.config import apply_overrides, load_config
 
 PEER_VERSION = "0.8.4"  # the version issue 4 names
 # Fabric's precisions that train on a CPU: "16-mixed" falls back to bf16-mixed there (with a
@@ -207,19 +207,19 @@ def _counted_flops(agent, batch) -> float:
 def main(argv: list[str] | None = None) -> int:
     p = bench_parser("peer", __doc__)
     p.add_argument("--repeats", type=int, default=3, help="timed updates per agent (median)")
-    p.add_argument("--warmup", type=int, default=1)
+    p.add_argument("--warmup", type=int, default=1, help="untimed updates first")
     p.add_argument("--threads", type=int, default=2, help="torch threads (0: leave as is)")
     p.add_argument("--precisions", nargs="+", default=["32-true", "bf16-mixed"],
                    choices=PRECISIONS, help="the peer's Fabric precisions to time")
     p.add_argument("--peer-compile", action="store_true",
                    help="the peer with algo.compile.enabled=True (torch.compile of its losses)")
     p.add_argument("--skip-ours-fp32", action="store_true", help="time our fast path only")
-    p.add_argument("--tasks", type=int, default=22)
-    p.add_argument("--actions", type=int, default=17)
+    p.add_argument("--tasks", type=int, default=22, help="tasks K of the synthetic batch")
+    p.add_argument("--actions", type=int, default=17, help="actions of the synthetic batch")
     args = p.parse_args(argv)
     check_minimums(p, args, repeats=1, warmup=0, threads=0, tasks=1, actions=2)
+    cfg = bench_config(p, args.config, args.set)
     try:
-        cfg = apply_overrides(load_config(args.config), args.set)
         overrides = {prec: peer_overrides(cfg, prec, args.peer_compile)
                      for prec in dict.fromkeys(args.precisions)}
     except ValueError as exc:

@@ -17,7 +17,6 @@ The process pins itself to one core (``--cores``) so the figures are single-core
 
 from __future__ import annotations
 
-import argparse
 import os
 import shutil
 import statistics
@@ -27,7 +26,7 @@ import tracemalloc
 
 import numpy as np
 
-from mtd.bench.common import check_minimums, machine
+from mtd.bench.common import argparser, check_minimums, machine
 from mtd.records import REQUIRED
 from mtd.replay import STRATEGIES, ReplayShard
 
@@ -104,22 +103,21 @@ def _array_bytes(records) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mtd.bench replay", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparser("replay", __doc__)
     parser.add_argument("--steps", type=int, default=100_000, help="steps held by the shard")
-    parser.add_argument("--batch", type=int, default=16)
-    parser.add_argument("--length", type=int, default=50)
+    parser.add_argument("--batch", type=int, default=16, help="windows per sampled batch (B)")
+    parser.add_argument("--length", type=int, default=50, help="steps per window (L)")
     parser.add_argument("--tasks", type=int, default=22, help="K")
     parser.add_argument("--image", type=int, default=64, help="image side in pixels")
     parser.add_argument("--repeats", type=int, default=300, help="batches per strategy")
     parser.add_argument("--persist-steps", type=int, default=20_000,
                         help="steps written for the persistence figures (0 skips them)")
     parser.add_argument("--cores", type=int, default=1, help="pin to this many cores (0: no)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic episodes")
     args = parser.parse_args(argv)
     # quantiles need two batches per strategy
     check_minimums(parser, args, steps=1, batch=1, length=1, tasks=1, image=1, repeats=2,
-                   persist_steps=1, cores=0)
+                   persist_steps=0, cores=0)
     if args.cores and hasattr(os, "sched_setaffinity"):
         allowed = sorted(os.sched_getaffinity(0))
         os.sched_setaffinity(0, set(allowed[-args.cores:]))

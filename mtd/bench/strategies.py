@@ -9,14 +9,13 @@ spread over seeds. Whether the paper's ordering shows up here is a finding, not 
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import sys
 import time
 
 import numpy as np
 
-from mtd.bench.common import check_minimums, machine
+from mtd.bench.common import argparser, check_minimums, config as bench_config, machine
 
 
 def run_one(strategy: str, seed: int, steps: int, overrides: list[str], eval_episodes: int):
@@ -36,31 +35,37 @@ def _fmt(values):
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m mtd.bench strategies", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--strategies", default="nr,fc,cpa,ac")
-    p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--steps", type=int, default=2500)
-    p.add_argument("--eval-episodes", type=int, default=200)
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p = argparser("strategies", __doc__)
+    p.add_argument("--strategies", default="nr,fc,cpa,ac",
+                   help="comma list of strategies (names or custom sets, e.g. PaFc+NaFc)")
+    p.add_argument("--seeds", type=int, default=3, help="seeds per strategy")
+    p.add_argument("--steps", type=int, default=2500, help="env steps per run")
+    p.add_argument("--eval-episodes", type=int, default=200,
+                   help="evaluation episodes per run (and of the random policy)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="overrides of configs/tiny.yaml (repeatable)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (1: the tiny model runs fastest on one)")
     args = p.parse_args(argv)
     check_minimums(p, args, seeds=1, steps=1, eval_episodes=1, threads=1)
-    import torch
-
-    torch.set_num_threads(args.threads)
-    from mtd.config import load_config
     from mtd.loop import evaluate
     from mtd.replay import parse_strategy
 
     strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
+    if not strategies:
+        p.error(f"--strategies {args.strategies!r} names no strategy")
     for s in strategies:
-        parse_strategy(s)
+        try:
+            parse_strategy(s)
+        except ValueError as exc:
+            p.error(f"--strategies: {' '.join(str(exc).split())}")
+    cfg = bench_config(p, "tiny", args.set)
+    import torch
+
+    torch.set_num_threads(args.threads)
     print(f"machine: {machine()}")
     print(f"tiny multi-task grid world, configs/tiny.yaml, {args.steps} env steps per run, "
           f"{args.seeds} seeds, {args.eval_episodes} evaluation episodes per run")
-    cfg = load_config("tiny", args.set)
     rand = evaluate(cfg, None, args.eval_episodes, seed=10_000)
     print(f"random policy: Overall {rand['overall_score']:.2f}, Assigned "
           f"{rand['assigned_score']:.2f}, mean assigned success "

@@ -18,7 +18,6 @@ Prints, each in the same run as its baseline:
 
 from __future__ import annotations
 
-import argparse
 import multiprocessing as mp
 import os
 import sys
@@ -28,7 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mtd.bench.common import machine
+from mtd.bench.common import argparser, check_minimums, config as bench_config, machine
+
+PARTS = ("fleet", "act", "run")  # what --skip may name, in the order they run
 
 
 def _plain_crafter_steps(seconds: float, seed: int, queue) -> None:
@@ -139,18 +140,30 @@ def short_run(preset: str, steps: int, overrides: list[str]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m mtd.bench system", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--actors", type=int, default=os.cpu_count() or 1)
+    p = argparser("system", __doc__)
+    p.add_argument("--actors", type=int, default=os.cpu_count() or 1,
+                   help="env actors of the prefill fleet (and plain crafter processes)")
     p.add_argument("--envs", type=int, default=8, help="envs per actor")
-    p.add_argument("--seconds", type=float, default=20.0)
-    p.add_argument("--act-steps", type=int, default=800)
+    p.add_argument("--seconds", type=float, default=20.0, help="seconds each fleet steps")
+    p.add_argument("--act-steps", type=int, default=800, help="env steps of each acting run")
     p.add_argument("--act-envs", default="8,16", help="comma list: envs per acting actor")
-    p.add_argument("--run-config", default="test")
-    p.add_argument("--run-steps", type=int, default=4000)
-    p.add_argument("--skip", default="", help="comma list of parts to skip: fleet,act,run")
+    p.add_argument("--run-config", default="test", help="preset of the short run")
+    p.add_argument("--run-steps", type=int, default=4000, help="env steps of the short run")
+    p.add_argument("--skip", default="", help="comma list of parts to skip: " + ",".join(PARTS))
     args = p.parse_args(argv)
-    skip = set(filter(None, args.skip.split(",")))
+    check_minimums(p, args, actors=1, envs=1, seconds=1, act_steps=1, run_steps=1)
+    skip = set(filter(None, (part.strip() for part in args.skip.split(","))))
+    if skip - set(PARTS):
+        p.error(f"--skip: unknown part {sorted(skip - set(PARTS))[0]!r}; the parts are "
+                f"{', '.join(PARTS)}")
+    try:
+        act_envs = [int(n) for n in args.act_envs.split(",")]
+    except ValueError:
+        act_envs = []
+    if not act_envs or min(act_envs) < 1:
+        p.error(f"--act-envs {args.act_envs!r}: give a comma list of env counts of at least 1")
+    if "run" not in skip:
+        bench_config(p, args.run_config)  # an unknown preset, before the other parts run
     print(f"machine: {machine()}")
     if "fleet" not in skip:
         # the baseline right before and right after the fleet: on a shared machine the
@@ -164,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{100 * fleet / plain:.0f} % of their mean (target >= 80 %)", flush=True)
     if "act" not in skip:
         for preset in ("laptop", "paper"):
-            for envs in map(int, args.act_envs.split(",")):
+            for envs in act_envs:
                 with_policy, env_only = acting_speed(preset, envs, args.act_steps)
                 print(f"acting ({preset} size, {envs} envs, 1 thread): {with_policy:.0f} "
                       f"steps/s with the policy, {env_only:.0f} steps/s env only"

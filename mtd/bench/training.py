@@ -25,8 +25,8 @@ import json
 import statistics
 import time
 
-from mtd.bench.common import check_minimums, machine, parser as bench_parser
-from mtd.config import apply_overrides, load_config
+from mtd.bench.common import (check_minimums, config as bench_config, machine,
+                              parser as bench_parser)
 
 
 def _timed(agent, times: list[float]):
@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="random-policy env steps first (default: replay.prefill)")
     p.add_argument("--updates", type=int, default=200, help="learner updates after the prefill")
     p.add_argument("--window", type=int, default=20, help="updates averaged for first/last loss")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the envs and the agent")
     p.add_argument("--json", default=None, metavar="PATH", help="also write the figures here")
     args = p.parse_args(argv)
     check_minimums(p, args, updates=1, window=1, prefill=1)
@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
         overrides.append(f"run.device={args.device}")
     if args.prefill is not None:
         overrides.append(f"replay.prefill={args.prefill}")
-    cfg = apply_overrides(load_config(args.config), overrides)
+    cfg = bench_config(p, args.config, overrides)
 
     from mtd.loop import _make_agent, env_spec, train  # torch and the envs load here
 

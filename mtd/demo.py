@@ -59,6 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes must be at least 1, got {args.episodes}")
+    if not 0 <= args.seed < 2**32:  # numpy's seeds, as mtd.launch
+        parser.error(f"--seed must be an integer in [0, 2**32), got {args.seed}")
     t0 = time.perf_counter()
     summaries = run_random(args.episodes, args.seed)
     steps = sum(s["length"] for s in summaries)

@@ -230,7 +230,7 @@ _META_MAX = 4096  # an array's [dtype, shape] header: a few dozen bytes in pract
 
 def _ext_hook(code: int, data: bytes):
     if code != _EXT_ARRAY:
-        raise RecordError(f"corrupt episode bytes: unknown ext type {code}")
+        raise RecordError(f"corrupt record bytes: unknown ext type {code}")
     # Only the header goes through an Unpacker: fed whole, an array over msgpack's default
     # 100 MiB buffer (an episode of 8534 or more 64x64x3 images) raised BufferFull.
     unpacker = msgpack.Unpacker(raw=False, max_buffer_size=_META_MAX)
@@ -238,15 +238,15 @@ def _ext_hook(code: int, data: bytes):
     try:
         dtype_str, shape = unpacker.unpack()
     except msgpack.OutOfData:
-        raise RecordError(f"corrupt episode bytes: an array's header is cut off or longer than "
+        raise RecordError(f"corrupt record bytes: an array's header is cut off or longer than "
                           f"{_META_MAX} bytes") from None
     offset = unpacker.tell()
     dtype = np.dtype(dtype_str)
     if dtype.hasobject:
-        raise RecordError("corrupt episode bytes: object dtype")
+        raise RecordError("corrupt record bytes: object dtype")
     count = int(np.prod(shape, dtype=np.int64))
     if len(data) - offset != count * dtype.itemsize:
-        raise RecordError(f"corrupt episode bytes: array of shape {shape} and dtype {dtype} "
+        raise RecordError(f"corrupt record bytes: array of shape {shape} and dtype {dtype} "
                           f"needs {count * dtype.itemsize} bytes, has {len(data) - offset}")
     return np.frombuffer(data, dtype=dtype, count=count, offset=offset).reshape(shape)
 
@@ -299,23 +299,24 @@ def decode(data: bytes) -> dict[str, Any]:
     """
     data = memoryview(data)
     if len(data) < _HEADER.size:
-        raise RecordError(f"truncated episode bytes: {len(data)} bytes, header needs "
+        raise RecordError(f"truncated record bytes: {len(data)} bytes, header needs "
                           f"{_HEADER.size}")
     magic, version, crc = _HEADER.unpack(data[: _HEADER.size])
     if magic != _MAGIC:
-        raise RecordError(f"not an episode record: magic {bytes(magic)!r}, expected {_MAGIC!r}")
+        raise RecordError(f"not an mtd record (an episode, checkpoint or batch): magic "
+                          f"{bytes(magic)!r}, expected {_MAGIC!r}")
     if version != _VERSION:
-        raise RecordError(f"unsupported episode format version {version}; this code reads "
+        raise RecordError(f"unsupported record format version {version}; this code reads "
                           f"version {_VERSION}")
     body = data[_HEADER.size:]
     if zlib.crc32(body) != crc:
-        raise RecordError("corrupt or truncated episode bytes: checksum mismatch")
+        raise RecordError("corrupt or truncated record bytes: checksum mismatch")
     try:
         obj = msgpack.unpackb(body, ext_hook=_ext_hook, raw=False, strict_map_key=True)
     except RecordError:
         raise
     except Exception as exc:  # msgpack raises several types on bad input
-        raise RecordError(f"corrupt episode bytes: {type(exc).__name__}: {exc}") from exc
+        raise RecordError(f"corrupt record bytes: {type(exc).__name__}: {exc}") from exc
     if not isinstance(obj, dict):
-        raise RecordError(f"corrupt episode bytes: top level is {type(obj).__name__}, not a map")
+        raise RecordError(f"corrupt record bytes: top level is {type(obj).__name__}, not a map")
     return obj

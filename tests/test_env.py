@@ -390,3 +390,8 @@ def test_random_demo_plays_scores_and_repeats(capsys):
     with pytest.raises(SystemExit) as exc:
         demo.main(["--episodes", "0"])
     assert exc.value.code == 2 and "--episodes must be at least 1" in capsys.readouterr().err
+    for seed in ("-1", str(2**32)):  # numpy's seeds; -1 was a numpy traceback
+        with pytest.raises(SystemExit) as exc:
+            demo.main(["--seed", seed])
+        assert exc.value.code == 2
+        assert f"--seed must be an integer in [0, 2**32), got {seed}" in capsys.readouterr().err

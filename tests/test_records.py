@@ -147,7 +147,7 @@ def test_corrupt_bytes():
     data[len(data) // 2] ^= 0xFF
     with pytest.raises(RecordError, match="checksum"):
         decode(bytes(data))
-    with pytest.raises(RecordError, match="not an episode record"):
+    with pytest.raises(RecordError, match="not an mtd record"):
         decode(b"XXXX" + bytes(data[4:]))
     bad_version = bytearray(data)
     bad_version[4] = 99

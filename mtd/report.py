@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import time
 from pathlib import Path
@@ -461,9 +462,15 @@ def build_report(paths: Sequence[str | Path], steps: int | None = None,
     why = {Path(p).resolve(): str(text) for p, text in (failed or {}).items()}
     for r in runs:
         r.failure = why.get(r.path.resolve(), "")
-    names = {tuple(r.info["task_names"]) for r in runs}
-    if len(names) > 1:
-        raise runlog.RunDirError("the runs have different task sets; report them separately")
+    sets: dict[tuple, RunData] = {}
+    for r in runs:
+        sets.setdefault(tuple(r.info["task_names"]), r)
+    if len(sets) > 1:
+        which = "; ".join(f"{str(r.path)!r} has {len(names)} ({', '.join(names[:3])}"
+                          f"{', ...' if len(names) > 3 else ''})"
+                          for names, r in list(sets.items())[:3])
+        raise runlog.RunDirError(f"the runs have different task sets: {which}; report them "
+                                 "separately")
     runs.sort(key=lambda r: (_strategy_key(r.strategy), r.seed, str(r.path)))
     _labels(runs)
     return runs, aggregate(runs, "result"), aggregate(runs, "eval_result")
@@ -476,9 +483,12 @@ def write_report(paths: Sequence[str | Path], out: str | Path, steps: int | None
     """Writes report.md, report.json and the PNGs to ``out``; returns report.json's dict."""
     if curves not in ("all", "first", "none"):
         raise ValueError(f"curves must be all, first or none; got {curves!r}")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {str(out)!r} is a file: give a folder (made if missing)")
+    old_plots = _plots_written(out)  # before anything is loaded or written
     runs, agg, eval_agg = build_report(paths, steps, failed, skipped)
     task_names = list(runs[0].info["task_names"])
-    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     plots: dict[str, Any] = {"curves": {}}
     if agg:
@@ -513,7 +523,28 @@ def write_report(paths: Sequence[str | Path], out: str | Path, steps: int | None
         "strategies": agg, "eval": eval_agg, "plots": plots,
     }
     runlog.atomic_write_json(out / "report.json", data)
+    for name in old_plots - _plot_files(plots):  # an earlier report's, not redrawn: stale
+        (out / name).unlink(missing_ok=True)
     return data
+
+
+def _plot_files(plots: Mapping) -> set[str]:
+    """The file names a report.json's ``plots`` lists."""
+    names = {v for k, v in plots.items() if isinstance(v, str)}
+    curves = plots.get("curves")
+    if isinstance(curves, Mapping):
+        names |= {v for v in curves.values() if isinstance(v, str)}
+    return {n for n in names if n == Path(n).name and n.endswith(".png")}
+
+
+def _plots_written(out: Path) -> set[str]:
+    """The plots the report.json already in ``out`` lists (an earlier report's), so that a new
+    report there removes those it does not redraw; only files a report wrote are removed."""
+    try:
+        old = json.loads((out / "report.json").read_text())
+        return _plot_files(old.get("plots") or {})
+    except (OSError, ValueError, AttributeError):
+        return set()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -543,11 +574,13 @@ def main(argv: list[str] | None = None) -> int:
     for p in skipped:
         print(f"warning: skipped {p}: not a run directory (no {runlog.RUN_INFO}) and holds "
               "none", file=sys.stderr)
-    print(f"report: {Path(args.out) / 'report.md'} ({len(data['runs'])} runs, "
-          f"{len(data['strategies'])} strategies with episodes)")
+    n_runs, n_strategies = len(data["runs"]), len(data["strategies"])
+    print(f"report: {Path(args.out) / 'report.md'} ({n_runs} run{'s' * (n_runs != 1)}, "
+          f"{n_strategies} {'strategy' if n_strategies == 1 else 'strategies'} with episodes)")
+    width = max([8, *map(len, data["strategies"])])
     for name, s in sorted(data["strategies"].items(),
                           key=lambda kv: -kv[1]["overall_score_mean"]):
-        print(f"  {name:<8} Overall {_pm(s['overall_score_mean'], s['overall_score_std']):<18}"
+        print(f"  {name:<{width}} Overall {_pm(s['overall_score_mean'], s['overall_score_std']):<18}"
               f" Assigned {_pm(s['assigned_score_mean'], s['assigned_score_std'])}")
     return 0
 

@@ -270,7 +270,7 @@ def test_cli_writes_the_report_and_refuses_non_run_dirs(sweep, tmp_path):
     proc = run_cli(root / "nr-seed0", tmp_path / "empty", tmp_path / "stray.txt",
                    "--out", tmp_path / "y", "--curves", "none")
     assert proc.returncode == 0, proc.stderr
-    assert "1 runs" in proc.stdout
+    assert "(1 run, 1 strategy with episodes)" in proc.stdout
     assert proc.stderr.count("warning: skipped ") == 2, proc.stderr
     proc = run_cli(root / "nr-seed0", tmp_path / "missing", "--out", tmp_path / "z")
     assert proc.returncode == 2 and "missing does not exist" in proc.stderr
@@ -281,8 +281,35 @@ def test_runs_with_different_task_sets_are_refused(tmp_path):
     write_synthetic_run(tmp_path / "a", "nr", 0, 5)
     runlog.write_run_info(tmp_path / "b", runlog.make_run_info("nr", 1, {}, "t", 10,
                                                               TASKS[:4]))
-    with pytest.raises(runlog.RunDirError, match="different task sets"):
+    with pytest.raises(runlog.RunDirError, match="different task sets") as err:
         report.build_report([tmp_path])
+    message = str(err.value)  # names a run of each set
+    assert f"{str(tmp_path / 'a')!r} has {len(TASKS)} ({TASKS[0]}, {TASKS[1]}, {TASKS[2]}, ...)" \
+        in message and f"{str(tmp_path / 'b')!r} has 4 (" in message, message
+
+
+def test_a_report_into_an_earlier_reports_folder_removes_its_stale_plots(tmp_path):
+    """report.md and report.json are rewritten; the curves of runs no longer reported were
+    left beside them. Only files the earlier report.json lists are removed."""
+    write_synthetic_run(tmp_path / "runs" / "a", "nr", 0, 10)
+    write_synthetic_run(tmp_path / "runs" / "b", "cpa", 0, 10)
+    out = tmp_path / "out"
+    first = report.write_report([tmp_path / "runs"], out)
+    assert sorted(first["plots"]["curves"].values()) == ["curve-a.png", "curve-b.png"]
+    (out / "mine.png").write_bytes(b"not a report's")
+    second = report.write_report([tmp_path / "runs" / "a"], out, curves="none")
+    assert second["plots"]["curves"] == {}
+    assert sorted(p.name for p in out.iterdir()) == ["mine.png", "per_task.png", "report.json",
+                                                     "report.md", "scores.png"]
+
+
+def test_report_out_must_be_a_folder(tmp_path):
+    write_synthetic_run(tmp_path / "a", "nr", 0, 5)
+    (tmp_path / "afile").write_text("kept")
+    proc = run_cli(tmp_path / "a", "--out", tmp_path / "afile")
+    assert proc.returncode == 2
+    assert f"--out {str(tmp_path / 'afile')!r} is a file: give a folder" in proc.stderr
+    assert (tmp_path / "afile").read_text() == "kept"
 
 
 def test_failed_runs_and_mixed_budgets_or_seeds_are_marked(tmp_path):

@@ -171,10 +171,19 @@ def _unknown(key: str) -> ConfigError:
                        f"{', '.join(_fields(Config))})")
 
 
+def _type_text(typ: Any) -> str:
+    """A type as a message says it: ``tuple[int, ...]`` is "a list of int, e.g. [4, 4, 4]"."""
+    if typing.get_origin(typ) is tuple:
+        args = typing.get_args(typ)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_type_text(args[0])}, e.g. [4, 4, 4]"
+        return f"a list of {len(args)} ({', '.join(map(_type_text, args))})"
+    return getattr(typ, "__name__", None) or str(typ).replace("typing.", "")
+
+
 def _coerce(key: str, value: Any, typ: Any) -> Any:
     def bad() -> ConfigError:
-        name = getattr(typ, "__name__", None) or str(typ).replace("typing.", "")
-        return ConfigError(f"config key {key!r} expects {name}, got {value!r}")
+        return ConfigError(f"config key {key!r} expects {_type_text(typ)}, got {value!r}")
 
     origin = typing.get_origin(typ)
     if typ is bool:
@@ -328,8 +337,12 @@ def _load_file(name_or_path: str | Path, seen: tuple) -> Config:
     if "base" in data:
         name = str(data.pop("base"))
         relative = path.parent / name
-        base = _load_file(relative if relative.suffix in (".yaml", ".yml") else name,
-                          seen + (path.resolve(),))
+        target = relative if relative.suffix in (".yaml", ".yml") else name
+        try:
+            resolve_config(target)
+        except ConfigError as exc:  # named here: the file's own problem is its base: line
+            raise ConfigError(f"config file {str(path)!r}, base: {name!r}: {exc}") from None
+        base = _load_file(target, seen + (path.resolve(),))
     # checked once, by load_config, after the files that build on it and the overrides
     return config_from_dict(data, base, check=False)
 

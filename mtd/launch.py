@@ -22,6 +22,7 @@ import os
 import socket
 import sys
 import time
+import warnings
 from pathlib import Path
 
 from mtd import runlog
@@ -106,7 +107,8 @@ def _check_resumed_replay(stored, cfg) -> None:
     old_n, new_n = stored.run.num_shards, cfg.run.num_shards
     if new_n != old_n:
         raise UsageError(f"run.num_shards={new_n} differs from the resumed run's {old_n}: its "
-                         f"episodes are stored per shard (shard_0..shard_{old_n - 1}); "
+                         "episodes are stored per shard ("
+                         + ("shard_0" if old_n == 1 else f"shard_0..shard_{old_n - 1}") + "); "
                          f"resume with run.num_shards={old_n}")
     old_c, new_c = stored.replay.capacity, cfg.replay.capacity
     if new_c < old_c:
@@ -150,6 +152,9 @@ def prepare(args: argparse.Namespace) -> dict:
         raise UsageError(f"--seed must be an integer in [0, 2**32), got {args.seed}")
     if args.resume:
         run_dir = Path(args.resume)
+        if not run_dir.exists():
+            raise UsageError(f"--resume {str(run_dir)!r} does not exist; give a directory "
+                             "that mtd.launch created")
         if not runlog.is_run_dir(run_dir):
             raise UsageError(f"--resume {str(run_dir)!r} is not a run directory (it has no "
                              f"{runlog.RUN_INFO}); give a directory that mtd.launch created")
@@ -168,6 +173,10 @@ def prepare(args: argparse.Namespace) -> dict:
             raise UsageError(f"--steps {args.steps} is not above the {taken} env steps the "
                              "resumed run has taken; leave it out to go on to the run's "
                              "budget, or give a larger one to extend the run")
+        if args.steps is None and taken >= int(info["steps"]):
+            raise UsageError(f"--resume {str(run_dir)!r}: the run has taken {taken} env steps "
+                             f"of its budget of {info['steps']}, so it is finished; give "
+                             f"--steps above {taken} to extend it")
         given = {"--strategy": (args.strategy, info["strategy"], _same_strategy),
                  "--config": (args.config, info["config_name"], same_config),
                  "--seed": (args.seed, int(info["seed"]), operator.eq)}
@@ -193,9 +202,13 @@ def prepare(args: argparse.Namespace) -> dict:
             raise UsageError("--strategy is required (nr, fc, cpa, aa, ac, all, or a custom "
                              "'+'-joined set such as PaFc+NaFc)")
         try:
-            parse_strategy(args.strategy)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                parse_strategy(args.strategy)
         except ValueError as exc:
             raise UsageError(" ".join(str(exc).split())) from None
+        for w in caught:  # a custom set without PaFc: one line, not Python's warning format
+            print(f"warning: {w.message}", file=sys.stderr)
         config_name = str(args.config or DEFAULT_CONFIG)
         try:
             cfg = load_config(config_name, args.set)

@@ -95,11 +95,14 @@ def parse_strategies(text: str) -> list[str]:
             name = _fallback_strategy(spec)
         else:
             try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
+                with warnings.catch_warnings(record=True) as caught:
+                    warnings.simplefilter("always")
                     name = strategy_name(parse_strategy(spec))
             except ValueError as exc:
                 raise SweepError(str(exc)) from None
+            if name not in out:  # a custom set without PaFc: said once, dry run too
+                for w in caught:
+                    print(f"warning: {w.message}", file=sys.stderr)
         if name not in out:
             out.append(name)
     if not out:

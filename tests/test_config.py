@@ -88,8 +88,9 @@ def test_round_trip_dict():
     ("model.deter=true", r"'model.deter' expects int"),
     ("run.compile=3", r"'run.compile' expects bool"),
     ("optim.model_lr=fast", r"'optim.model_lr' expects float"),
-    ("model.encoder_kernels=4", r"'model.encoder_kernels' expects"),
-    ("env.size=[64]", r"'env.size' expects"),
+    ("model.encoder_kernels=4",
+     r"'model.encoder_kernels' expects a list of int, e.g. \[4, 4, 4\], got 4"),
+    ("env.size=[64]", r"'env.size' expects a list of 2 \(int, int\), got \[64\]"),
     ("run.precision=fp8", r"'run.precision' must be one of auto, fp32, bf16, fp16"),
     ("model.deter=0", r"'model.deter' must be positive"),
     ("replay.prefill=-1", r"'replay.prefill' must be >= 0"),
@@ -187,8 +188,9 @@ def test_base_presets(tmp_path):
         load_config(loop)
     bad = tmp_path / "bad.yaml"
     bad.write_text("base: nope\n")
-    with pytest.raises(ConfigError, match="unknown config 'nope'"):
+    with pytest.raises(ConfigError, match="unknown config 'nope'") as err:
         load_config(bad)
+    assert f"config file {str(bad)!r}, base: 'nope': unknown config 'nope'" in str(err.value)
 
 
 def test_learner_threads_default_to_learner_cpus():

@@ -83,7 +83,33 @@ def test_resume_of_a_non_run_dir(clean_env, capsys):
     assert launch.main(["--resume", str(clean_env / "notarun")]) == 2
     assert "is not a run directory" in capsys.readouterr().err
     assert launch.main(["--resume", str(clean_env / "missing")]) == 2
+    assert "missing' does not exist" in capsys.readouterr().err
     assert not (clean_env / "missing").exists()
+
+
+def test_a_custom_set_without_pafc_is_one_warning_line(clean_env, capsys):
+    plan = launch.prepare(launch.parse_args(["--strategy", "NaFc", "--config", "test",
+                                             "--logdir", str(clean_env / "run")]))
+    assert plan["strategy"] == "NaFc"
+    err = capsys.readouterr().err
+    assert err == ("warning: custom strategy NaFc does not replay PaFc: every strategy of the "
+                   "paper includes PaFc (the assigned task, completed later)\n"), err
+
+
+def test_resume_of_a_finished_run_needs_a_larger_budget(clean_env, capsys):
+    """Without --steps a finished run had nothing to do: Ray started, nothing ran, and
+    run.json gained a resume entry. Refused before anything starts; --steps extends it."""
+    run = _test_run(clean_env)  # a budget of 3000
+    runlog.atomic_write_json(run / "state.json", {"env_steps": 3008})
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    assert launch.main(["--resume", str(run)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert "has taken 3008 env steps of its budget of 3000, so it is finished; give --steps " \
+        "above 3008" in err, err
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before
+    assert launch.prepare(launch.parse_args(["--resume", str(run), "--steps", "5000"]))[
+        "steps"] == 5000
 
 
 def test_resume_strategy_mismatch_and_existing_logdir(clean_env, capsys):
@@ -118,7 +144,8 @@ def test_resume_strategy_mismatch_and_existing_logdir(clean_env, capsys):
 
 
 @pytest.mark.parametrize("override,match", [
-    ("run.num_shards=2", "run.num_shards=2 differs from the resumed run's 1"),
+    ("run.num_shards=2", "run.num_shards=2 differs from the resumed run's 1: its episodes "
+                         "are stored per shard (shard_0); resume with run.num_shards=1"),
     ("replay.capacity=1000", "replay.capacity=1000 is below the resumed run's 50000"),
 ])
 def test_resume_refuses_overrides_that_drop_stored_episodes(clean_env, capsys, override,

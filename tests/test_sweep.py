@@ -378,3 +378,13 @@ def test_a_run_that_finished_just_before_the_stop_keeps_its_result(tmp_path, fak
     running = [spec]
     sweep._stop(running, 5, logdir / "logs", quiet)
     assert spec.result == "finished" and running == []
+
+
+def test_a_custom_set_without_pafc_is_warned_once_before_any_run(capsys):
+    """Each run's launch warns in its own log; the sweep (a dry run too) said nothing."""
+    from mtd.sweep import parse_strategies
+
+    assert parse_strategies("cpa,NaFc,nafc") == ["cpa", "NaFc"]
+    err = capsys.readouterr().err
+    assert err.count("warning: custom strategy NaFc does not replay PaFc") == 1, err
+    assert err.count("\n") == 1

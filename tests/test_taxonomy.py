@@ -203,6 +203,12 @@ def test_unknown_strategy_lists_valid_names(spec):
     assert "No Relabel" in msg and "'+'" in msg
 
 
+def test_an_empty_name_between_plus_signs_is_named():
+    for spec in ("PaFc++NaFc", "PaFc+", "+PaFc"):  # it read "'' is not a strategy name"
+        with pytest.raises(ValueError, match="an empty name between '\\+' signs"):
+            parse_strategy(spec)
+
+
 def test_bad_strategy_types():
     with pytest.raises(ValueError, match="must be a name"):
         parse_strategy(3)

@@ -905,3 +905,67 @@ def test_run_compile_compiles_the_recurrent_steps_and_matches_eager(monkeypatch,
             assert torch.allclose(pc[k], pe[k], rtol=1e-4, atol=1e-6), k
     finally:
         torch._dynamo.reset()
+
+
+def test_actor_and_critic_losses_match_the_documented_formulas(monkeypatch):
+    """docs/model.md / behavior.py: r_t, d_t = gamma * P(cont | s_t) (d_0 = gamma * real cont),
+    R_t = r_t + d_t ((1 - 0.95) v_{t+1} + 0.95 R_{t+1}), R_H = v_H (slow critic),
+    w_t = prod_{k<t} d_k; actor on states 0..H-2 with a_t and sg(R_{t+1} - v_t),
+    critic on states 0..H-1 against R_t, both weighted by w_t."""
+    import mtd.model.agent as agent_mod
+    from mtd.model import Agent, behavior, random_batch
+
+    K, A, IMG = 3, 5, (32, 32, 3)
+    cfg = load_config("test", ["model.encoder_kernels=[4,4,4]", "model.decoder_kernels=[5,6,6]",
+                               "behavior.horizon=5", "run.precision=fp32"])
+    agent = Agent(cfg, K, A, IMG, device="cpu", seed=0)
+    seen = {}
+    real = agent_mod.imagine_and_losses
+
+    def spy(*args):
+        seen["args"] = args
+        return real(*args)
+
+    monkeypatch.setattr(agent_mod, "imagine_and_losses", spy)
+    agent.train_step(random_batch(8, 16, K, A, IMG, seed=0))
+    h, z, task, cont = seen["args"][4:8]
+    assert set(cont.tolist()) == {0.0, 1.0}
+    torch.manual_seed(1)
+    with torch.no_grad():  # rewards, values and a policy far from constant / uniform
+        agent.wm.reward.out.bias.add_(1.0)
+        agent.wm.reward.out.weight.add_(torch.randn_like(agent.wm.reward.out.weight))
+        agent.slow_critic.out.bias.add_(3.0)
+        agent.slow_critic.out.weight.add_(torch.randn_like(agent.slow_critic.out.weight))
+        agent.critic.out.weight.add_(torch.randn_like(agent.critic.out.weight))
+        agent.actor.out.weight.add_(3 * torch.randn_like(agent.actor.out.weight))
+    real_imagine = behavior.imagine
+
+    def imagine(*args, **kw):
+        seen["inp"], seen["actions"] = real_imagine(*args, **kw)
+        return seen["inp"], seen["actions"]
+
+    monkeypatch.setattr(behavior, "imagine", imagine)
+    actor_loss, critic_loss, _ = behavior.imagine_and_losses(
+        agent.wm, agent.actor, agent.critic, agent.slow_critic, h, z, task, cont, cfg,
+        torch.Generator().manual_seed(0), agent.precision)
+
+    inp, actions = seen["inp"].float(), seen["actions"]
+    H, F, gamma, lam, eta = cfg.behavior.horizon, h.shape[1] + z.shape[1], 0.99, 0.95, 3e-3
+    assert inp.shape[0] == H + 1 and actions.shape[0] == H
+    with torch.no_grad():
+        r = agent.wm.reward(inp[..., :F]).squeeze(-1)
+        d = gamma * torch.sigmoid(agent.wm.cont(inp[..., :F]).squeeze(-1))
+        d[0] = gamma * cont
+        v = agent.slow_critic(inp).squeeze(-1)
+        R = torch.empty(H, inp.shape[1])
+        nxt = v[H]
+        for t in reversed(range(H)):
+            nxt = R[t] = r[t] + d[t] * ((1 - lam) * v[t + 1] + lam * nxt)
+        w = torch.cumprod(torch.cat([torch.ones_like(d[:1]), d[:-1]]), 0)
+        logp = torch.log_softmax(agent.actor(inp[:-2]), -1)
+        logp_a = logp.gather(-1, actions[:-1, :, None]).squeeze(-1)
+        ent = -(logp.exp() * logp).sum(-1)
+        actor_want = -(w[:-2] * (logp_a * (R[1:] - v[:-2]) + eta * ent)).mean()
+        critic_want = (w[:-1] * 0.5 * (agent.critic(inp[:-1]).squeeze(-1) - R) ** 2).mean()
+    torch.testing.assert_close(actor_loss.detach(), actor_want, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(critic_loss.detach(), critic_want, rtol=1e-4, atol=1e-6)

@@ -243,3 +243,21 @@ def test_a_folder_named_like_a_preset_does_not_hide_it(tmp_path, monkeypatch):
     assert load_config("tiny").env.kind == "tiny"  # its base: test, a preset too
     (tmp_path / "mine.yaml").write_text("base: paper\nmodel:\n  deter: 512\n")
     assert load_config("mine.yaml").model.deter == 512  # paths still work
+
+
+@pytest.mark.parametrize("preset", ["laptop", "test", "tiny"])
+def test_presets_keep_the_papers_method_constants(preset):
+    # laptop.yaml: "everything not listed keeps the paper's value"; alpha and lambda are the
+    # method's constants (design section 7: KL balance 0.8, lambda 0.95), listed by no preset.
+    cfg = load_config(preset)
+    assert cfg.loss.kl_balance == 0.8
+    assert cfg.behavior.lambda_ == 0.95
+
+
+def test_laptop_preset_keeps_the_papers_value_for_every_key_it_does_not_list():
+    listed = yaml.safe_load((CONFIG_DIR / "laptop.yaml").read_text())
+    paper, laptop = config_to_dict(load_config("paper")), config_to_dict(load_config("laptop"))
+    for section, values in paper.items():
+        for key, value in values.items():
+            if key not in (listed.get(section) or {}):
+                assert laptop[section][key] == value, f"{section}.{key}"

@@ -131,3 +131,23 @@ def test_critic_loss_weighted_and_stops_target_gradient():
     loss.backward()
     assert target.grad is None or target.grad.abs().sum() == 0
     assert v.grad[0, 0].item() == pytest.approx(0.5 * (1.0 - 3.0) / 2)
+
+
+def test_actor_loss_stops_the_advantage_gradient():  # mutant L8: advantage.detach() dropped
+    logits = torch.zeros(1, 2, 2, requires_grad=True)
+    adv = torch.tensor([[1.0, -2.0]], requires_grad=True)
+    loss, _ = L.actor_loss(logits, torch.tensor([[0, 1]]), adv, torch.ones(1, 2), 0.1)
+    loss.backward()
+    assert adv.grad is None or adv.grad.abs().sum() == 0  # sg(advantage): only the actor learns
+
+
+def test_kl_balance_default_alpha_is_0_8():  # mutant L13: default balance 0.8 -> 0.5
+    torch.manual_seed(0)
+    post = torch.randn(2, 3, 4, 5, requires_grad=True)
+    prior = torch.randn(2, 3, 4, 5, requires_grad=True)
+    loss, _ = L.kl_balance(post, prior, torch.ones(2, 3))  # no balance given
+    loss.backward()
+    p2, q2 = post.detach().requires_grad_(), prior.detach().requires_grad_()
+    L.categorical_kl(p2, q2).mean().backward()
+    torch.testing.assert_close(prior.grad, 0.8 * q2.grad)
+    torch.testing.assert_close(post.grad, 0.2 * p2.grad)

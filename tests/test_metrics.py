@@ -97,3 +97,15 @@ def test_scores_overall_and_assigned():
     assert out["assigned_score"] == pytest.approx(metrics.crafter_score([50, 100, 0, 0]))
     with pytest.raises(ValueError, match="at least one"):
         metrics.scores([])
+
+
+def test_assigned_rate_counts_completions_only_in_episodes_where_the_task_was_assigned():
+    # Summaries from stats lines (runlog.summaries_from_stats) need not be consistent: the
+    # second lists task 0 as completed while assigned although it was never assigned.
+    f, t = False, True
+    s1 = {"completed": [t, f], "assigned": [t, f], "completed_while_assigned": [t, f]}
+    s2 = {"completed": [t, f], "assigned": [f, f], "completed_while_assigned": [t, f]}
+    out = metrics.scores([s1, s2])
+    assert out["assigned_counts"].tolist() == [1, 0]
+    assert out["assigned_rates"].tolist() == [100.0, 0.0]
+    assert out["assigned_score"] == pytest.approx(np.sqrt(101.0) - 1.0)

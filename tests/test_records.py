@@ -1,5 +1,9 @@
 """Episode records: builder, validation errors naming the field, and the msgpack codec."""
 
+import struct
+import zlib
+
+import msgpack
 import numpy as np
 import pytest
 
@@ -239,3 +243,44 @@ def test_builder_errors():
     b = EpisodeBuilder()
     with pytest.raises(RuntimeError, match="reset"):
         b.finish()
+
+
+def _small_record(n=3, k=2):
+    rec = {
+        "image": np.zeros((n, 4, 4, 3), np.uint8),
+        "action": np.zeros(n, np.int64),
+        "assigned": np.zeros(n, np.int16),
+        "task_reward": np.zeros((n, k), np.float32),
+        "task_completed": np.zeros((n, k), bool),
+        "is_first": np.eye(1, n, 0, bool)[0],
+        "is_last": np.eye(1, n, n - 1, bool)[0],
+        "is_terminal": np.zeros(n, bool),
+    }
+    validate(rec)
+    return rec
+
+
+@pytest.mark.parametrize("key", ["policy_version", "episode_key"])
+def test_validate_refuses_an_optional_field_of_the_wrong_dtype(key):  # mutant D10
+    rec = _small_record()
+    rec[key] = np.asarray(3, np.int64)
+    validate(rec)
+    rec[key] = np.asarray(3, np.int32)
+    with pytest.raises(RecordError, match=key):
+        validate(rec)
+
+
+def test_decode_refuses_an_array_payload_with_extra_bytes():  # mutant D7
+    good = encode({"x": np.arange(3, dtype=np.int16)})
+    meta = msgpack.packb(["<i2", [3]])
+
+    def framed(payload):  # magic and version of a real encoding, then a valid CRC
+        body = msgpack.packb({"x": msgpack.ExtType(1, meta + payload)}, use_bin_type=True)
+        return good[:5] + struct.pack("<I", zlib.crc32(body)) + body
+
+    raw = np.arange(3, dtype=np.int16).tobytes()
+    assert framed(raw) == good  # the hand-made framing is the codec's
+    np.testing.assert_array_equal(decode(framed(raw))["x"], np.arange(3))
+    data = framed(raw + b"\x00")
+    with pytest.raises(RecordError, match="needs 6 bytes, has 7"):
+        decode(data)

@@ -6,6 +6,7 @@ from gymnasium.utils.env_checker import check_env
 
 from mtd.config import load_config
 from mtd.envs import TinyMultiTask, make_env
+from mtd.envs.assignment import TaskAssignment
 from mtd.loop import Collector, evaluate
 from mtd.records import validate
 
@@ -130,3 +131,25 @@ def test_greedy_oracle_policy_solves_it():
     cfg = load_config("test", ["env.kind=tiny", "env.length=24"])
     result = evaluate(cfg, oracle, episodes=20, seed=0)
     assert np.all(result["assigned_rates"] == 100.0)
+
+
+def test_reset_forgets_the_previous_episodes_completions():
+    rng = np.random.default_rng(0)
+    ta = TaskAssignment(3)
+    ta.reset(rng)
+    ta.update(np.array([True, True, True]), rng)
+    assert ta.all_done
+    ta.reset(rng)
+    assert not ta.all_done and ta.completed.tolist() == [False, False, False]
+    now, _ = ta.update(np.array([True, False, False]), rng)
+    assert now.tolist() == [True, False, False]  # task 0 completes again in the new episode
+
+
+def test_a_task_completed_in_one_episode_completes_again_in_the_next():
+    env = TinyMultiTask(num_tasks=4, grid=5, length=50, assignment=np.eye(4)[0])
+    for _ in range(2):  # object 0 is the top-left corner: up, up, left, left from the centre
+        env.reset(seed=0)
+        for a in (3, 3, 1, 1):
+            obs, r, term, trunc, info = env.step(a)
+        assert info["task_completed"].tolist() == [True, False, False, False]
+        assert r == 1.0 and int(np.argmax(obs["task"])) != 0  # and it reassigns

@@ -530,8 +530,10 @@ def test_resume_after_sigterm(tmp_path):
     assert [r["env_steps"] for r in info["resumes"]] == [first["env_steps"]]
     from mtd import launch
 
-    plan = launch.prepare(launch.parse_args(["--resume", str(run_dir)]))
-    assert plan["cfg"].replay.capacity == bigger and plan["steps"] == 4000  # kept
+    plan = launch.prepare(launch.parse_args(["--resume", str(run_dir), "--steps", "5000"]))
+    assert plan["cfg"].replay.capacity == bigger and plan["steps"] == 5000  # capacity kept
+    with pytest.raises(launch.UsageError, match="of its budget of 4000, so it is finished"):
+        launch.prepare(launch.parse_args(["--resume", str(run_dir)]))  # the budget is kept
     # the resumed segment acted with the checkpoint's weights from its first step
     resumed = [line for line in runlog.read_stats(run_dir / "stats.jsonl")
                if line["env_step"] > first["env_steps"]]

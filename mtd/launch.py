@@ -142,6 +142,15 @@ def _same_strategy(given: str, stored: str) -> bool:
     return canonical_strategy(given) == canonical_strategy(stored)
 
 
+def _finished(run_dir: Path) -> bool:
+    """Whether the run's summary.json says it finished (a damaged one: not finished)."""
+    try:
+        summary = runlog._read_json(run_dir / "summary.json")
+    except runlog.RunDirError:
+        return False
+    return isinstance(summary, dict) and summary.get("finished") is True
+
+
 def prepare(args: argparse.Namespace) -> dict:
     """Validates every argument; returns what the run needs. Raises :class:`UsageError`."""
     from mtd.replay import parse_strategy
@@ -173,7 +182,9 @@ def prepare(args: argparse.Namespace) -> dict:
             raise UsageError(f"--steps {args.steps} is not above the {taken} env steps the "
                              "resumed run has taken; leave it out to go on to the run's "
                              "budget, or give a larger one to extend the run")
-        if args.steps is None and taken >= int(info["steps"]):
+        if args.steps is None and taken >= int(info["steps"]) and _finished(run_dir):
+            # (a run stopped at its budget before its summary said so is resumed: that writes
+            # its final summary and checkpoint, which is how a sweep completes it)
             raise UsageError(f"--resume {str(run_dir)!r}: the run has taken {taken} env steps "
                              f"of its budget of {info['steps']}, so it is finished; give "
                              f"--steps above {taken} to extend it")

@@ -101,6 +101,11 @@ def test_resume_of_a_finished_run_needs_a_larger_budget(clean_env, capsys):
     run.json gained a resume entry. Refused before anything starts; --steps extends it."""
     run = _test_run(clean_env)  # a budget of 3000
     runlog.atomic_write_json(run / "state.json", {"env_steps": 3008})
+    # stopped at its budget before the summary said finished (a signal at the very end):
+    # resumed, which writes the final summary (how a sweep completes it)
+    runlog.atomic_write_json(run / "summary.json", {"finished": False, "env_steps": 3008})
+    assert launch.prepare(launch.parse_args(["--resume", str(run)]))["steps"] == 3000
+    runlog.atomic_write_json(run / "summary.json", {"finished": True, "env_steps": 3008})
     before = {p.name: p.read_bytes() for p in run.iterdir()}
     assert launch.main(["--resume", str(run)]) == 2
     err = capsys.readouterr().err.strip()

@@ -68,3 +68,50 @@ def test_bad_arguments():
         RateLimiter(train_every=1, prefill=0, budget=0)
     with pytest.raises(ValueError, match="tolerance"):
         RateLimiter(train_every=1, prefill=0, budget=10, tolerance=0)
+
+
+def test_the_insert_buffer_grows_with_the_tolerance():
+    """LM2: the buffer is max(min_buffer, tolerance * U*) (limiter docstring): a configured
+    tolerance is not ignored in favour of min_buffer."""
+    lim = RateLimiter(train_every=1, prefill=0, budget=100_000, tolerance=0.1, min_buffer=4,
+                      inserts=2000, updates=2000, ready=True)
+    assert lim.buffer() == 200
+    assert lim.insert_allowance() == 200
+    lim2 = RateLimiter(train_every=1, prefill=0, budget=100_000, tolerance=0.01, min_buffer=4,
+                       inserts=2000, updates=2000, ready=True)
+    assert lim2.insert_allowance() == 20
+
+
+def test_no_update_is_granted_before_the_replay_is_ready():
+    """LM5: "the learner waits when data is missing" (design 8): past the prefill, but with
+    no episode in replay yet (not ready), no update may be granted."""
+    lim = RateLimiter(train_every=1, prefill=0, budget=100)
+    assert lim.grant_inserts(10) == 10
+    assert lim.target_updates() == 10
+    assert lim.sample_allowance() == 0 and lim.grant_updates(5) == 0 and lim.updates == 0
+    lim.ready = True
+    assert lim.sample_allowance() == 10
+
+
+def test_final_updates_follow_the_steps_granted_past_the_budget():
+    """LM6: final_updates is the target at max(budget, inserts): the coordinator rounds a
+    grant up to whole actor units, so inserts may pass the budget (limiter docstring)."""
+    lim = RateLimiter(train_every=4, prefill=10, budget=50, ready=True)
+    lim.inserts = 54  # as Coordinator.acquire_steps adds a rounded-up grant
+    assert lim.final_updates == 11
+    assert lim.grant_updates(100) == 11
+    assert lim.done
+
+
+def test_a_grant_that_crosses_the_prefill_stops_at_the_buffer():
+    """Ready during the prefill (the first episodes reported), the allowance was the whole
+    budget: one grant of 901 steps put the learner 180 updates behind against a buffer of 4.
+    Now it is the rest of the prefill and the buffer, as after the prefill."""
+    lim = RateLimiter(train_every=5, prefill=100, budget=1000, inserts=99, ready=True)
+    assert lim.insert_allowance() == 1 + (lim.buffer() + 1) * 5 - 1 == 25
+    assert lim.grant_inserts(10_000) == 25
+    assert lim.target_updates() - lim.updates == lim.buffer()  # behind by the buffer, no more
+    assert lim.insert_allowance() == 0
+    lim.ready = False  # not ready: inserts are not limited (Reverb's min_size_to_sample)
+    assert lim.insert_allowance() == 1000 - 124
+

@@ -61,9 +61,10 @@ class RateLimiter:
         left = self.budget - self.inserts
         if left <= 0:
             return 0
-        if not self.ready or self.inserts < self.prefill:
+        if not self.ready:
             return left
-        # largest I with floor((I - prefill) / train_every) - updates <= buffer
+        # largest I with floor((I - prefill) / train_every) - updates <= buffer (in prefill
+        # too: the rest of the prefill and the buffer, not the whole budget in one grant)
         limit = self.prefill + (self.updates + self.buffer() + 1) * self.train_every - 1
         return max(0, min(left, limit - self.inserts))
 

@@ -969,3 +969,125 @@ def test_actor_and_critic_losses_match_the_documented_formulas(monkeypatch):
         critic_want = (w[:-1] * 0.5 * (agent.critic(inp[:-1]).squeeze(-1) - R) ** 2).mean()
     torch.testing.assert_close(actor_loss.detach(), actor_want, rtol=1e-4, atol=1e-6)
     torch.testing.assert_close(critic_loss.detach(), critic_want, rtol=1e-4, atol=1e-6)
+
+
+def test_a_checkpoint_with_a_negative_update_count_is_refused(tmp_path):
+    """CK8: _check refuses an update count that is not a count (>= 0), in check_file and in
+    load, before the agent changes."""
+    from mtd import records
+    from mtd.config import load_config
+    from mtd.model import Agent
+    from mtd.model.checkpoint import check_file
+
+    cfg = load_config("test", ["model.encoder_kernels=[4,4,4]", "model.decoder_kernels=[5,6,6]"])
+    agent = Agent(cfg, 3, 5, (32, 32, 3), device="cpu", seed=0)
+    path = tmp_path / "a.mtd"
+    agent.save(path)
+    data = records.decode(path.read_bytes())
+    data["meta"]["updates"] = -1
+    bad = tmp_path / "bad.mtd"
+    bad.write_bytes(records.encode(data))
+    with pytest.raises(ValueError, match="update count is -1"):
+        check_file(bad, cfg.model, 3, 5, (32, 32, 3))
+    with pytest.raises(ValueError, match="update count is -1"):
+        agent.load(bad)
+    assert agent.updates == 0
+
+
+_K, _A, _IMG = 3, 5, (32, 32, 3)
+
+
+def _wm_agent(*overrides, seed=0):
+    import torch
+
+    from mtd.config import load_config
+    from mtd.model import Agent
+
+    torch.set_num_threads(1)
+    cfg = load_config("test", ["model.encoder_kernels=[4,4,4]", "model.decoder_kernels=[5,6,6]",
+                               *overrides])
+    return Agent(cfg, _K, _A, _IMG, device="cpu", seed=seed)
+
+
+def _wm_batch(seed=0):
+    from mtd.model import random_batch
+
+    return random_batch(8, 16, _K, _A, _IMG, seed=seed)
+
+
+def test_the_reward_head_is_trained_on_tanh_clipped_rewards():
+    """WM7: design 7 / docs/model.md: the reward head is a unit Gaussian on tanh(r) under
+    behavior.reward_transform=tanh (the default); "none" trains on r itself."""
+    b = _wm_batch()
+    big, bigger, one = ({k: v.copy() for k, v in b.items()} for _ in range(3))
+    big["reward"][:] = 20.0      # tanh(20) == tanh(40) == 1 in float32
+    bigger["reward"][:] = 40.0
+    one["reward"][:] = 1.0
+    tanh_agent = _wm_agent()
+    m20, m40 = tanh_agent.loss_metrics(big), tanh_agent.loss_metrics(bigger)
+    assert m20["reward_loss"] == m40["reward_loss"]
+    raw = _wm_agent("behavior.reward_transform=none")  # same seed: same weights
+    assert raw.loss_metrics(one)["reward_loss"] == pytest.approx(m20["reward_loss"], rel=1e-6)
+    assert raw.loss_metrics(big)["reward_loss"] > 50 * m20["reward_loss"]
+
+
+def test_the_world_model_state_resets_at_an_episode_start_inside_a_window():
+    """WM9: docs/model.md: random_batch has an episode start mid-window (window 1, step L/2);
+    "the model handles [it]: the state resets there". So nothing before it changes the
+    posterior states from it on."""
+    import torch
+
+    agent = _wm_agent()
+    b = _wm_batch()
+    t = 8
+    assert b["is_first"][1, t] and not b["is_first"][1, 1:t].any()
+    changed = {k: v.copy() for k, v in b.items()}
+    changed["image"][1, :t] = 255 - changed["image"][1, :t]
+    changed["action"][1, 1:t] = (changed["action"][1, 1:t] + 1) % _A
+
+    def states(batch):
+        with torch.no_grad(), agent.precision.autocast():
+            _, _, (h, z) = agent.wm.loss(agent._tensors(batch), None, agent.cfg)
+        return h, z
+
+    (h1, z1), (h2, z2) = states(b), states(changed)
+    assert not torch.equal(h1[1, :t], h2[1, :t])  # the change reaches the steps before it
+    assert torch.equal(h1[1, t:], h2[1, t:]) and torch.equal(z1[1, t:], z2[1, t:])
+
+
+def test_the_posterior_takes_the_task_label():
+    """WM10: design 7 change 2: q(z | h, x, tau). A different label at every real step moves
+    the posterior, so the KL and posterior entropy change (the prior takes no task)."""
+    b = _wm_batch()
+    changed = {k: v.copy() for k, v in b.items()}
+    changed["task"] = np.roll(changed["task"], 1, axis=-1)
+    agent = _wm_agent()
+    m1, m2 = agent.loss_metrics(b), agent.loss_metrics(changed)
+    assert m1["kl_loss"] != m2["kl_loss"] and m1["post_entropy"] != m2["post_entropy"]
+    assert m1["image_loss"] != m2["image_loss"]
+
+
+def test_task_accuracy_counts_only_unmasked_steps():
+    """WM11: design 6: masked steps (after the label's task-terminal step) carry no weight on
+    task prediction; the task_accuracy metric is a mean over the unmasked steps. The task
+    head is made to always predict task 0; labels are 0 where mask is 1, 1 elsewhere."""
+    import torch
+
+    agent = _wm_agent()
+    with torch.no_grad():
+        agent.wm.task.out.weight.zero_()
+        agent.wm.task.out.bias.copy_(torch.tensor([10.0, 0.0, 0.0]))
+    b = _wm_batch()
+    assert ((b["mask"] == 0) & (b["valid"] == 1)).any()
+    labels = np.where(b["mask"] == 1, 0, 1)
+    b["task"] = np.eye(_K, dtype=np.float32)[labels]
+    assert agent.loss_metrics(b)["task_accuracy"] == 1.0
+
+
+def test_the_kl_free_nats_come_from_the_config():
+    """WM12: loss.kl_free is the free-nats floor of both KL terms (design 7: 0 for the paper,
+    1.0 in configs/tiny.yaml)."""
+    b = _wm_batch()
+    m0 = _wm_agent("loss.kl_free=0.0").loss_metrics(b)
+    assert m0["kl_loss"] == pytest.approx(m0["kl"], rel=1e-5)  # both balance terms equal KL
+    assert _wm_agent("loss.kl_free=1000.0").loss_metrics(b)["kl_loss"] == pytest.approx(1000.0)

@@ -93,3 +93,102 @@ def test_updates_wait_for_a_window_with_a_candidate_task(monkeypatch):
     _, result = train(cfg, "fc", 200, seed=0, agent=stub)
     assert len(refused) == 5
     assert result.updates == stub.updates == (result.env_steps - 8) // 2  # all caught up
+
+
+class _StubAgent:
+    def __init__(self):
+        self.updates = 0
+        self.rng = np.random.default_rng(0)
+
+    def policy(self, obs, state, greedy=False):
+        return self.rng.integers(0, 5, obs["image"].shape[0]), state
+
+    def train_step(self, batch):
+        self.updates += 1
+        return {"model_loss": 1.0}
+
+
+def test_the_loop_samples_with_the_configured_strategy_capacity_and_weighting(monkeypatch):
+    """LP3, LP4, LP7: train() hands the shard the run's strategy and replay.prioritize_ends,
+    and builds it with replay.capacity."""
+    import mtd.replay
+    from mtd.config import load_config
+    from mtd.loop import train
+    from mtd.replay import parse_strategy
+
+    seen = []
+
+    class Spy(mtd.replay.ReplayShard):
+        def sample(self, batch_size, length, strategy="nr", rng=None, prioritize_ends=False):
+            seen.append((strategy, prioritize_ends, self.capacity_steps, self.num_steps))
+            return super().sample(batch_size, length, strategy, rng, prioritize_ends)
+
+    monkeypatch.setattr(mtd.replay, "ReplayShard", Spy)
+    cfg = load_config("tiny", ["replay.prefill=20", "run.train_every=4", "replay.batch=2",
+                               "replay.length=4", "replay.capacity=40",
+                               "replay.prioritize_ends=true"])
+    _, result = train(cfg, "aa", 160, seed=0, agent=_StubAgent())
+    assert result.updates > 5 and len(seen) == result.updates
+    assert all(s == parse_strategy("aa") for s, *_ in seen)
+    assert all(p is True for _, p, _, _ in seen)
+    assert all(cap == 40 and n <= 40 for _, _, cap, n in seen)
+
+
+class _FakeEnv:
+    """A one-task env whose episodes last ``length`` steps (truncated)."""
+
+    def __init__(self, length: int):
+        import gymnasium as gym
+
+        self.length = length
+        self.action_space = gym.spaces.Discrete(3)
+        self.t = 0
+
+    def _obs(self):
+        return {"image": np.full((4, 4, 3), self.t, np.uint8), "task": np.ones(1, np.uint8)}
+
+    def reset(self, seed=None, options=None):
+        self.t = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.t += 1
+        info = {"task_rewards": np.zeros(1, np.float32), "task_completed": np.zeros(1, bool)}
+        return self._obs(), 0.0, False, self.t >= self.length, info
+
+
+def test_evaluate_takes_exactly_the_first_episode_of_each_env(monkeypatch):
+    """LP5: evaluate's docstring: each env contributes exactly its first episode, so short
+    episodes are not over-represented. Envs of episode lengths 1, 2, 3."""
+    import mtd.loop
+    from mtd.config import load_config
+
+    monkeypatch.setattr(mtd.loop, "make_env", lambda env_cfg, seed: _FakeEnv(1 + seed % 3))
+    lengths = []
+    real = mtd.loop.metrics.episode_summary
+
+    def summary(record):
+        lengths.append(len(record["is_first"]))
+        return real(record)
+
+    monkeypatch.setattr(mtd.loop.metrics, "episode_summary", summary)
+    scores = mtd.loop.evaluate(load_config("tiny"), None, episodes=3, seed=0, batch=3)
+    assert scores["episodes"] == 3 and sorted(lengths) == [2, 3, 4]
+
+
+def test_the_policy_sees_is_first_on_the_entry_after_a_reset():
+    """LP6: after an env's episode ends and it is reset, the next policy call has
+    is_first True for that env (the policy resets its latent, design 7), False otherwise."""
+    from mtd.loop import Collector
+
+    seen = []
+
+    def policy(obs, state, greedy=False):
+        seen.append(obs["is_first"].tolist())
+        return np.zeros(len(obs["is_first"]), np.int64), state
+
+    collector = Collector([_FakeEnv(2), _FakeEnv(3)], seed=0)
+    finished = [[f.env_index for f in collector.step(policy)] for _ in range(6)]
+    assert finished == [[], [0], [1], [0], [], [0, 1]]
+    assert seen == [[True, True], [False, False], [True, False], [False, True],
+                    [True, False], [False, False]]

@@ -389,3 +389,43 @@ def test_new_directories_are_fsynced_into_their_parents(tmp_path, monkeypatch):
     synced.clear()
     atomic.make_dirs(tmp_path / "a" / "b")  # nothing new: nothing to sync
     assert synced == []
+
+
+def test_stats_lines_without_a_mode_count_as_training_episodes():
+    """RL5: filter_stats docstring: lines without a mode (Crafter's own stats.jsonl) count as
+    train."""
+    lines = [{"length": 5, "reward": 0.0, "env_step": 10},
+             {"length": 6, "reward": 0.0, "env_step": 20, "mode": "eval"}]
+    assert runlog.filter_stats(lines) == [lines[0]]
+    assert runlog.filter_stats(lines, mode="eval") == [lines[1]]
+    assert runlog.filter_stats(lines, mode=None) == lines
+
+
+def test_crafter_lines_count_an_achievement_unlocked_once_as_completed():
+    """RL6: summaries_from_stats docstring: without assignment information a task is
+    completed when its achievement count is at least 1."""
+    line = {"length": 5, "reward": 1.0, "achievement_a": 1, "achievement_b": 0,
+            "achievement_c": 3}
+    (s,) = runlog.summaries_from_stats([line], ["a", "b", "c"])
+    assert s["completed"].tolist() == [True, False, True]
+    assert not s["assigned"].any() and not s["completed_while_assigned"].any()
+
+
+def test_summary_cuts_the_evaluation_episodes_at_the_step_budget_too(tmp_path):
+    """RL8: write_summary(steps=...) scores eval.jsonl over the same cut as stats.jsonl, as
+    mtd.report does (report.py reads both with filter_stats(..., steps))."""
+    names = ["a", "b"]
+    base = {"length": 5, "reward": 0.0, "achievement_a": 0, "achievement_b": 0,
+            "assigned": [], "completed": [], "completed_while_assigned": []}
+    run = tmp_path / "run"
+    run.mkdir()
+    for fname, mode in ((runlog.STATS, "train"), (runlog.EVAL_STATS, "eval")):
+        with runlog.StatsWriter(run / fname) as w:
+            w.write({**base, "env_step": 50, "mode": mode})
+            w.write({**base, "env_step": 500, "mode": mode, "completed": ["a"]})
+    s = runlog.write_summary(run, strategy="nr", seed=0, config={"run": {"train_every": 5}},
+                             env_steps=500, updates=10, train_ratio_achieved=0.2,
+                             finished=True, wall_time_s=1.0, task_names=names, steps=100)
+    assert s["episodes"] == 1
+    assert s["eval"]["episodes"] == 1 and s["eval"]["overall_rates"] == {"a": 0.0, "b": 0.0}
+    assert json.loads((run / runlog.SUMMARY).read_text())["eval"]["episodes"] == 1

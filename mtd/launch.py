@@ -159,6 +159,7 @@ def prepare(args: argparse.Namespace) -> dict:
         raise UsageError(f"--steps must be a positive number of env steps, got {args.steps}")
     if args.seed is not None and not 0 <= args.seed < MAX_SEED:
         raise UsageError(f"--seed must be an integer in [0, 2**32), got {args.seed}")
+    warned: list[str] = []
     if args.resume:
         run_dir = Path(args.resume)
         if not run_dir.exists():
@@ -218,8 +219,9 @@ def prepare(args: argparse.Namespace) -> dict:
                 parse_strategy(args.strategy)
         except ValueError as exc:
             raise UsageError(" ".join(str(exc).split())) from None
-        for w in caught:  # a custom set without PaFc: one line, not Python's warning format
-            print(f"warning: {w.message}", file=sys.stderr)
+        # a custom set without PaFc: one line, not Python's warning format, once every check
+        # has passed (main prints them; a refused launch prints its error only)
+        warned = [f"warning: {w.message}" for w in caught]
         config_name = str(args.config or DEFAULT_CONFIG)
         try:
             cfg = load_config(config_name, args.set)
@@ -248,7 +250,7 @@ def prepare(args: argparse.Namespace) -> dict:
         _check_address(address)
     return {"cfg": cfg, "strategy": strategy, "seed": seed, "steps": steps,
             "run_dir": run_dir.resolve(), "config_name": config_name, "address": address,
-            "resume": bool(args.resume)}
+            "resume": bool(args.resume), "warnings": warned}
 
 
 def _connect(address: str | None, cfg) -> bool:
@@ -376,6 +378,8 @@ def main(argv: list[str] | None = None) -> int:
         _check_networks(plan["cfg"], spec)
         if plan["resume"]:
             _check_checkpoint(plan, spec)
+        for line in plan["warnings"]:
+            print(line, file=sys.stderr)
         lock = _lock_run_dir(plan)  # before Ray starts, which takes seconds to minutes
         try:
             embedded = _connect(plan["address"], plan["cfg"])

@@ -462,18 +462,23 @@ def build_report(paths: Sequence[str | Path], steps: int | None = None,
     why = {Path(p).resolve(): str(text) for p, text in (failed or {}).items()}
     for r in runs:
         r.failure = why.get(r.path.resolve(), "")
-    sets: dict[tuple, RunData] = {}
-    for r in runs:
-        sets.setdefault(tuple(r.info["task_names"]), r)
-    if len(sets) > 1:
-        which = "; ".join(f"{str(r.path)!r} has {len(names)} ({', '.join(names[:3])}"
-                          f"{', ...' if len(names) > 3 else ''})"
-                          for names, r in list(sets.items())[:3])
-        raise runlog.RunDirError(f"the runs have different task sets: {which}; report them "
-                                 "separately")
+    for r in runs[1:]:
+        if list(r.info["task_names"]) != list(runs[0].info["task_names"]):
+            raise runlog.RunDirError(f"the runs have different task sets: "
+                                     f"{_task_difference(runs[0], r)}; report them separately")
     runs.sort(key=lambda r: (_strategy_key(r.strategy), r.seed, str(r.path)))
     _labels(runs)
     return runs, aggregate(runs, "result"), aggregate(runs, "eval_result")
+
+
+def _task_difference(a: RunData, b: RunData) -> str:
+    """Where two runs' task lists first differ, naming both runs."""
+    ta, tb = list(a.info["task_names"]), list(b.info["task_names"])
+    na, nb = repr(str(a.path)), repr(str(b.path))
+    if len(ta) != len(tb):
+        return f"{na} has {len(ta)} tasks, {nb} has {len(tb)}"
+    j = next(i for i, (x, y) in enumerate(zip(ta, tb)) if x != y)
+    return f"task {j} is {ta[j]!r} in {na} and {tb[j]!r} in {nb}"
 
 
 def write_report(paths: Sequence[str | Path], out: str | Path, steps: int | None = None,
@@ -485,7 +490,8 @@ def write_report(paths: Sequence[str | Path], out: str | Path, steps: int | None
         raise ValueError(f"curves must be all, first or none; got {curves!r}")
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {str(out)!r} is a file: give a folder (made if missing)")
+        raise ValueError(f"the report folder {str(out)!r} is a file: give a folder (made if "
+                         "missing)")
     old_plots = _plots_written(out)  # before anything is loaded or written
     runs, agg, eval_agg = build_report(paths, steps, failed, skipped)
     task_names = list(runs[0].info["task_names"])
@@ -524,7 +530,12 @@ def write_report(paths: Sequence[str | Path], out: str | Path, steps: int | None
     }
     runlog.atomic_write_json(out / "report.json", data)
     for name in old_plots - _plot_files(plots):  # an earlier report's, not redrawn: stale
-        (out / name).unlink(missing_ok=True)
+        stale = out / name
+        try:
+            if stale.is_file() or stale.is_symlink():
+                stale.unlink()
+        except (OSError, ValueError):  # the report is written: a plot left is no error
+            pass
     return data
 
 

@@ -84,9 +84,14 @@ def _fallback_strategy(spec: str) -> str:
     return "+".join(a for a in abbrevs if a in chosen)
 
 
-def parse_strategies(text: str) -> list[str]:
+def parse_strategies(text: str, warn: Callable[[str], None] | None = None) -> list[str]:
     """Comma-separated strategy specs -> canonical names (``mtd.replay.parse_strategy``),
-    duplicates dropped, order kept."""
+    duplicates dropped, order kept. ``warn`` gets each warning line once (a custom set
+    without PaFc), stderr by default."""
+    if warn is None:
+        def warn(line: str) -> None:
+            print(line, file=sys.stderr)
+
     out: list[str] = []
     for spec in (s for s in text.split(",") if s.strip()):
         try:
@@ -102,7 +107,7 @@ def parse_strategies(text: str) -> list[str]:
                 raise SweepError(str(exc)) from None
             if name not in out:  # a custom set without PaFc: said once, dry run too
                 for w in caught:
-                    print(f"warning: {w.message}", file=sys.stderr)
+                    warn(f"warning: {w.message}")
         if name not in out:
             out.append(name)
     if not out:
@@ -256,8 +261,8 @@ def run_sweep(strategies: Sequence[str] | str, seeds: int | Sequence[int], steps
     SIGHUP that stops the sweep; before the fifteenth session that error ended the sweep
     before it passed SIGTERM on, and its runs went on as orphans)."""
     log = _tolerant(log)
-    names = parse_strategies(strategies) if isinstance(strategies, str) else \
-        parse_strategies(",".join(strategies))
+    names = parse_strategies(strategies if isinstance(strategies, str) else
+                             ",".join(strategies), warn=log)
     seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
     if not seed_list or (isinstance(seeds, int) and seeds < 1):
         raise SweepError(f"--seeds must be at least 1, got {seeds}")

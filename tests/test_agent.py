@@ -998,12 +998,9 @@ _K, _A, _IMG = 3, 5, (32, 32, 3)
 
 
 def _wm_agent(*overrides, seed=0):
-    import torch
-
     from mtd.config import load_config
     from mtd.model import Agent
 
-    torch.set_num_threads(1)
     cfg = load_config("test", ["model.encoder_kernels=[4,4,4]", "model.decoder_kernels=[5,6,6]",
                                *overrides])
     return Agent(cfg, _K, _A, _IMG, device="cpu", seed=seed)

@@ -28,7 +28,12 @@ import pytest
     ("strategies", ["--strategies", "nr,bogus"], "--strategies: unknown strategy 'bogus'"),
     ("strategies", ["--strategies", ","], "--strategies ',' names no strategy"),
     ("strategies", ["--set", "model.deter=x"], "config key 'model.deter' expects int"),
-    ("system", ["--seconds", "0"], "--seconds must be at least 1, got 0.0"),  # divided by it
+    ("system", ["--seconds", "0"], "--seconds must be positive, got 0.0"),  # divided by it
+    ("env", ["--seed", "-1"], "--seed must be an integer in [0, 2**32), got -1"),
+    ("replay", ["--seed", str(2**32)], "--seed must be an integer in [0, 2**32)"),
+    ("training", ["--config", "tiny", "--seed", "-1"], "--seed must be an integer in"),
+    ("training", ["--config", "tiny", "--json", "/no/such/folder/t.json"],
+     "--json '/no/such/folder/t.json': its folder does not exist"),  # after the whole run
     ("system", ["--skip", "fleet,bogus"], "--skip: unknown part 'bogus'; the parts are fleet"),
     ("system", ["--act-envs", "8,x"], "--act-envs '8,x': give a comma list"),
     ("system", ["--skip", "fleet,act", "--run-config", "nope"], "unknown config 'nope'"),

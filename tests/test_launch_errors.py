@@ -91,9 +91,13 @@ def test_a_custom_set_without_pafc_is_one_warning_line(clean_env, capsys):
     plan = launch.prepare(launch.parse_args(["--strategy", "NaFc", "--config", "test",
                                              "--logdir", str(clean_env / "run")]))
     assert plan["strategy"] == "NaFc"
-    err = capsys.readouterr().err
-    assert err == ("warning: custom strategy NaFc does not replay PaFc: every strategy of the "
-                   "paper includes PaFc (the assigned task, completed later)\n"), err
+    assert plan["warnings"] == ["warning: custom strategy NaFc does not replay PaFc: every "
+                                "strategy of the paper includes PaFc (the assigned task, "
+                                "completed later)"]
+    assert capsys.readouterr().err == ""  # main prints it once every check has passed
+    assert launch.main(["--strategy", "NaFc", "--config", "nope"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "unknown config 'nope'" in err, err  # no warning
 
 
 def test_resume_of_a_finished_run_needs_a_larger_budget(clean_env, capsys):

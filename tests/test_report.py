@@ -283,9 +283,15 @@ def test_runs_with_different_task_sets_are_refused(tmp_path):
                                                               TASKS[:4]))
     with pytest.raises(runlog.RunDirError, match="different task sets") as err:
         report.build_report([tmp_path])
-    message = str(err.value)  # names a run of each set
-    assert f"{str(tmp_path / 'a')!r} has {len(TASKS)} ({TASKS[0]}, {TASKS[1]}, {TASKS[2]}, ...)" \
-        in message and f"{str(tmp_path / 'b')!r} has 4 (" in message, message
+    message = str(err.value)  # names both runs and where they differ
+    assert f"{str(tmp_path / 'a')!r} has {len(TASKS)} tasks, {str(tmp_path / 'b')!r} has 4" \
+        in message, message
+    swapped = [*TASKS[:3], TASKS[4], TASKS[3], *TASKS[5:]]  # same length, order differs
+    runlog.write_run_info(tmp_path / "b", runlog.make_run_info("nr", 1, {}, "t", 10, swapped))
+    with pytest.raises(runlog.RunDirError) as err:
+        report.build_report([tmp_path])
+    assert f"task 3 is {TASKS[3]!r} in {str(tmp_path / 'a')!r} and {TASKS[4]!r} in " \
+        f"{str(tmp_path / 'b')!r}" in str(err.value), str(err.value)
 
 
 def test_a_report_into_an_earlier_reports_folder_removes_its_stale_plots(tmp_path):
@@ -297,10 +303,12 @@ def test_a_report_into_an_earlier_reports_folder_removes_its_stale_plots(tmp_pat
     first = report.write_report([tmp_path / "runs"], out)
     assert sorted(first["plots"]["curves"].values()) == ["curve-a.png", "curve-b.png"]
     (out / "mine.png").write_bytes(b"not a report's")
+    (out / "curve-b.png").unlink()
+    (out / "curve-b.png").mkdir()  # a listed name that is no file now: left, no error
     second = report.write_report([tmp_path / "runs" / "a"], out, curves="none")
     assert second["plots"]["curves"] == {}
-    assert sorted(p.name for p in out.iterdir()) == ["mine.png", "per_task.png", "report.json",
-                                                     "report.md", "scores.png"]
+    assert sorted(p.name for p in out.iterdir()) == ["curve-b.png", "mine.png", "per_task.png",
+                                                     "report.json", "report.md", "scores.png"]
 
 
 def test_report_out_must_be_a_folder(tmp_path):
@@ -308,7 +316,7 @@ def test_report_out_must_be_a_folder(tmp_path):
     (tmp_path / "afile").write_text("kept")
     proc = run_cli(tmp_path / "a", "--out", tmp_path / "afile")
     assert proc.returncode == 2
-    assert f"--out {str(tmp_path / 'afile')!r} is a file: give a folder" in proc.stderr
+    assert f"the report folder {str(tmp_path / 'afile')!r} is a file: give a folder" in proc.stderr
     assert (tmp_path / "afile").read_text() == "kept"
 
 

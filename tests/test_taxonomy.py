@@ -207,6 +207,9 @@ def test_an_empty_name_between_plus_signs_is_named():
     for spec in ("PaFc++NaFc", "PaFc+", "+PaFc"):  # it read "'' is not a strategy name"
         with pytest.raises(ValueError, match="an empty name between '\\+' signs"):
             parse_strategy(spec)
+    for spec in (["", "PaFc"], frozenset({""})):
+        with pytest.raises(ValueError, match="an empty name in the set"):
+            parse_strategy(spec)
 
 
 def test_bad_strategy_types():

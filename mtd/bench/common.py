@@ -87,6 +87,12 @@ def check_minimums(parser, args, **minimums: int) -> None:
             parser.error(f"--{name.replace('_', '-')} must be at least {low}, got {value}")
 
 
+def check_seed(parser, value: int, flag: str = "--seed") -> None:
+    """``parser.error`` for a seed NumPy refuses, in ``mtd.launch``'s words."""
+    if not 0 <= value < 2**32:
+        parser.error(f"{flag} must be an integer in [0, 2**32), got {value}")
+
+
 def median_time(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
     """Median wall time of ``fn()`` in seconds over ``repeats`` calls after ``warmup`` calls."""
     for _ in range(warmup):

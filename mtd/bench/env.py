@@ -20,7 +20,7 @@ import time
 import crafter
 import numpy as np
 
-from mtd.bench.common import argparser, check_minimums, machine
+from mtd.bench.common import argparser, check_minimums, check_seed, machine
 from mtd.envs import MultiTaskCrafter
 
 
@@ -92,6 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="the envs' seed")
     args = parser.parse_args(argv)
     check_minimums(parser, args, steps=1, block=1, resets=1)
+    check_seed(parser, args.seed)
     print(f"machine: {machine()}")
     s = step_speed(args.steps, args.block, args.seed)
     print(f"step: plain crafter.Env {s['plain_steps_per_s']:.0f} steps/s, MultiTaskCrafter "

@@ -26,7 +26,7 @@ import tracemalloc
 
 import numpy as np
 
-from mtd.bench.common import argparser, check_minimums, machine
+from mtd.bench.common import argparser, check_minimums, check_seed, machine
 from mtd.records import REQUIRED
 from mtd.replay import STRATEGIES, ReplayShard
 
@@ -118,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     # quantiles need two batches per strategy
     check_minimums(parser, args, steps=1, batch=1, length=1, tasks=1, image=1, repeats=2,
                    persist_steps=0, cores=0)
+    check_seed(parser, args.seed)
     if args.cores and hasattr(os, "sched_setaffinity"):
         allowed = sorted(os.sched_getaffinity(0))
         os.sched_setaffinity(0, set(allowed[-args.cores:]))

@@ -151,7 +151,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--run-steps", type=int, default=4000, help="env steps of the short run")
     p.add_argument("--skip", default="", help="comma list of parts to skip: " + ",".join(PARTS))
     args = p.parse_args(argv)
-    check_minimums(p, args, actors=1, envs=1, seconds=1, act_steps=1, run_steps=1)
+    check_minimums(p, args, actors=1, envs=1, act_steps=1, run_steps=1)
+    if not args.seconds > 0:  # the fleets' rates divide by it
+        p.error(f"--seconds must be positive, got {args.seconds}")
     skip = set(filter(None, (part.strip() for part in args.skip.split(","))))
     if skip - set(PARTS):
         p.error(f"--skip: unknown part {sorted(skip - set(PARTS))[0]!r}; the parts are "

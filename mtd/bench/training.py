@@ -24,8 +24,9 @@ from __future__ import annotations
 import json
 import statistics
 import time
+from pathlib import Path
 
-from mtd.bench.common import (check_minimums, config as bench_config, machine,
+from mtd.bench.common import (check_minimums, check_seed, config as bench_config, machine,
                               parser as bench_parser)
 
 
@@ -63,6 +64,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", default=None, metavar="PATH", help="also write the figures here")
     args = p.parse_args(argv)
     check_minimums(p, args, updates=1, window=1, prefill=1)
+    check_seed(p, args.seed)
+    if args.json and not Path(args.json).resolve().parent.is_dir():  # before the run, not after
+        p.error(f"--json {args.json!r}: its folder does not exist")
     from mtd.replay import parse_strategy
 
     try:  # before the model is built

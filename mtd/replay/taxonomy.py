@@ -121,9 +121,9 @@ def parse_strategy(spec: StrategySpec) -> frozenset[str]:
     else:
         raise ValueError(f"strategy must be a name, a '+'-joined string or a set of "
                          f"abbreviations, got {type(spec).__name__}; {_valid_text()}")
-    if "" in tokens:  # 'PaFc++NaFc', a leading or trailing '+'
-        raise ValueError(f"unknown strategy {spec!r}: an empty name between '+' signs; "
-                         f"{_valid_text()}")
+    if "" in tokens:  # 'PaFc++NaFc', a leading or trailing '+'; '' in a set
+        where = "between '+' signs" if isinstance(spec, str) else "in the set"
+        raise ValueError(f"unknown strategy {spec!r}: an empty name {where}; {_valid_text()}")
     unknown = sorted({tok for tok in tokens if tok.lower() not in _LOOKUP})
     if unknown:
         raise ValueError(f"unknown strategy {spec!r}: {', '.join(map(repr, unknown))} "

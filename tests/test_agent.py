@@ -1088,3 +1088,59 @@ def test_the_kl_free_nats_come_from_the_config():
     m0 = _wm_agent("loss.kl_free=0.0").loss_metrics(b)
     assert m0["kl_loss"] == pytest.approx(m0["kl"], rel=1e-5)  # both balance terms equal KL
     assert _wm_agent("loss.kl_free=1000.0").loss_metrics(b)["kl_loss"] == pytest.approx(1000.0)
+
+
+def _policy(*overrides, seed=0):
+    from mtd.config import load_config
+    from mtd.model import Policy
+
+    cfg = load_config("test", ["model.encoder_kernels=[4,4,4]", "model.decoder_kernels=[5,6,6]",
+                               *overrides])
+    return Policy(cfg, 3, 5, (32, 32, 3), seed=seed)
+
+
+def _one_obs(n, first):
+    rng = np.random.default_rng(0)
+    one = {"image": rng.integers(0, 256, (1, 32, 32, 3), dtype=np.uint8),
+           "task": np.eye(3, dtype=np.float32)[[1]]}
+    obs = {k: np.repeat(v, n, axis=0) for k, v in one.items()}
+    obs["is_first"] = np.full(n, first)
+    return obs
+
+
+def test_no_state_means_every_env_starts_now_whatever_is_first_says(one_thread):
+    """P1 (policy docstring: the state ``None`` stands for "all envs start now": zero state
+    and zero previous action, as at is_first)."""
+    pol = _policy("run.eval_state_mean=true")  # greedy acting without sampling
+    a1, s1 = pol(_one_obs(2, True), None, greedy=True)
+    a2, s2 = pol(_one_obs(2, False), None, greedy=True)
+    assert np.array_equal(a1, a2)
+    for key in s1:
+        assert torch.equal(s1[key], s2[key]), key
+
+
+def test_env_actor_policy_follows_run_eval_state_mean(one_thread):
+    """P5: with run.eval_state_mean the Policy's greedy latent is the posterior's mode (the
+    same observation gives the same latent in every env), as Agent.policy's; without it the
+    latent is sampled (DreamerV2's evaluation)."""
+    obs = _one_obs(64, True)
+    _, s_mode = _policy("run.eval_state_mean=true")(obs, None, greedy=True)
+    _, s_samp = _policy("run.eval_state_mean=false")(obs, None, greedy=True)
+    assert len(np.unique(s_mode["stoch"].numpy(), axis=0)) == 1
+    assert len(np.unique(s_samp["stoch"].numpy(), axis=0)) > 1
+
+
+def test_is_first_zeroes_the_carried_previous_action(one_thread):
+    """P6 (policy docstring: ``h_t = GRU(h_{t-1}, [z_{t-1}, a_{t-1}])``, state *and action*
+    zeroed where is_first). The carried action here is 3, not the 0 of a fresh state, so a
+    previous action that leaks through shows."""
+    pol = _policy("run.eval_state_mean=true")
+    obs = _one_obs(2, True)
+    _, fresh = pol(obs, None, greedy=True)
+    g = torch.Generator().manual_seed(0)
+    carried = {"deter": torch.randn(2, fresh["deter"].shape[1], generator=g),
+               "stoch": fresh["stoch"].flip(-1).clone(),
+               "action": torch.tensor([3, 3])}
+    _, reset = pol(obs, carried, greedy=True)
+    for key in fresh:
+        assert torch.equal(reset[key], fresh[key]), key

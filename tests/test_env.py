@@ -9,7 +9,7 @@ from gymnasium.utils.env_checker import check_env
 import mtd  # noqa: F401  (registers mtd/MultiTaskCrafter-v0)
 from mtd.envs import MultiTaskCrafter, worldgen
 from mtd.envs.crafter_env import MIN_SIZE, make_deterministic
-from mtd.tasks import NUM_TASKS, TASKS
+from mtd.tasks import NUM_TASKS, TASK_INDEX, TASKS
 
 
 def play(env, seed, steps=None, rng_seed=0):
@@ -395,3 +395,52 @@ def test_random_demo_plays_scores_and_repeats(capsys):
             demo.main(["--seed", seed])
         assert exc.value.code == 2
         assert f"--seed must be an integer in [0, 2**32), got {seed}" in capsys.readouterr().err
+
+
+def test_every_episode_gets_the_full_time_limit():
+    """E2: reset zeroes the step counter, so the second episode is truncated at `length` too."""
+    env = MultiTaskCrafter(area=(16, 16), length=4)
+    noop = env.action_names.index("noop")
+    for _ in range(2):
+        env.reset(seed=0)
+        truncs = [env.step(noop)[3] for _ in range(4)]
+        assert truncs == [False, False, False, True]
+
+
+def test_completing_the_last_open_task_terminates_even_on_the_last_step():
+    """E3, E7 (design 3: terminated when every task is completed; truncated only at the time
+    limit of an episode that did not terminate; discount 0 only on death)."""
+    last = TASK_INDEX["collect_stone"]
+    env = MultiTaskCrafter(area=(16, 16), length=3, assignment=np.eye(NUM_TASKS)[last])
+    env.reset(seed=2)
+    noop = env.action_names.index("noop")
+    env.step(noop), env.step(noop)
+    env._tasks.completed[:] = True  # every other task already done this episode
+    env._tasks.completed[last] = False
+    env._env._player.achievements[TASKS[last]] = 1  # unlocked by the next step
+    obs, r, term, trunc, info = env.step(noop)
+    assert info["task_completed"][last] and r >= 0.9
+    assert term and not trunc and info["discount"] == 1.0
+
+
+def test_unseeded_resets_draw_new_worlds_from_the_envs_rng():
+    """E6: every world seed comes from the env's RNG; one seed fixes all later episodes, which
+    differ from each other (the same world every episode would train on one map)."""
+    def worlds(env):
+        out = []
+        for _ in range(3):
+            env.reset()
+            out.append((env._env._seed, env._env._world._mat_map.copy()))
+        return out
+
+    a = worlds(MultiTaskCrafter(area=(16, 16), seed=3))
+    b = worlds(MultiTaskCrafter(area=(16, 16), seed=3))
+    assert [s for s, _ in a] == [s for s, _ in b]  # reproducible
+    assert len({s for s, _ in a}) == 3
+    assert not np.array_equal(a[0][1], a[1][1]) and not np.array_equal(a[1][1], a[2][1])
+
+
+def test_task_index_is_the_position_in_tasks():
+    """K2 (design 2: a task's index is its position in TASKS)."""
+    assert TASK_INDEX == {name: i for i, name in enumerate(TASKS)}
+    assert TASK_INDEX["collect_coal"] == 0 and TASK_INDEX["wake_up"] == NUM_TASKS - 1

@@ -511,3 +511,101 @@ def test_small_output_conv_weight_gradient_from_windows_matches_nn_conv2d():
     # float32: the stock module's path
     x = torch.randn(3, 24, 14, 14, requires_grad=True)
     assert "Conv2dFn" not in type(conv(x).grad_fn).__name__
+
+
+def _small_rssm(seed=0):
+    from mtd.model.nets import init_weights
+    from mtd.model.rssm import RSSM
+
+    torch.manual_seed(seed)
+    r = RSSM(deter=16, hidden=12, stoch=4, classes=5, embed=10, num_tasks=3, num_actions=6)
+    init_weights(r)
+    r.reset_split()
+    return r
+
+
+def test_the_prior_is_linear_layernorm_elu_linear_of_h(one_thread):
+    """R1, R2 (design 7 / rssm docstring: prior p(z | h) = MLP(h) with one hidden layer,
+    LayerNorm + ELU as everywhere in DreamerV2)."""
+    import torch.nn.functional as F
+
+    r = _small_rssm()
+    with torch.no_grad():
+        for p in (r.prior_norm.weight, r.prior_norm.bias, r.prior_hidden.bias):
+            p.add_(0.3 * torch.randn_like(p))
+        h = 2 * torch.randn(5, 16)
+        x = F.linear(h, r.prior_hidden.weight, r.prior_hidden.bias)
+        x = F.elu(F.layer_norm(x, (12,), r.prior_norm.weight, r.prior_norm.bias, 1e-3))
+        want = F.linear(x, r.prior_out.weight, r.prior_out.bias).view(5, 4, 5)
+        torch.testing.assert_close(r.prior_logits(h), want, atol=1e-5, rtol=1e-5)
+
+
+def test_split_layers_take_the_glorot_bound_of_the_concatenated_layer(one_thread):
+    """R5 (RSSM.reset_split: Glorot fans of the single layer over [z, a] and [h, embed, task])."""
+    r = _small_rssm()
+    for parts, fan_in in (((r.img_in_stoch.weight, r.img_in_action.weight), 20 + 6),
+                          ((r.post_h.weight, r.post_embed.weight, r.post_task.weight),
+                           16 + 10 + 3)):
+        bound = (6.0 / (fan_in + 12)) ** 0.5
+        top = max(w.abs().max().item() for w in parts)
+        assert 0.9 * bound < top <= bound, (top, bound)
+
+
+def test_mlp_is_linear_layernorm_act_blocks_then_a_linear_output(one_thread):
+    """N3 (LayerNorm dropped), N4 (activation not model.act): nets.MLP's documented
+    ``layers x (Linear -> LayerNorm -> act) -> Linear``."""
+    import torch.nn.functional as F
+
+    from mtd.model.nets import MLP, init_weights
+
+    torch.manual_seed(0)
+    for act, fn in (("elu", F.elu), ("silu", F.silu)):
+        mlp = MLP(7, 3, layers=2, units=5, act=act, norm="layer")
+        init_weights(mlp)
+        sd = {k: v.detach() for k, v in mlp.state_dict().items()}
+        with torch.no_grad():
+            for k in sd:
+                if k.startswith("body.1.") or k.startswith("body.4."):
+                    sd[k] = sd[k] + 0.3 * torch.randn_like(sd[k])
+            mlp.load_state_dict(sd)
+            x = 2 * torch.randn(4, 7)
+            y = x
+            for lin, ln in (("body.0", "body.1"), ("body.3", "body.4")):
+                y = F.linear(y, sd[f"{lin}.weight"], sd[f"{lin}.bias"])
+                y = fn(F.layer_norm(y, (5,), sd[f"{ln}.weight"], sd[f"{ln}.bias"], 1e-3))
+            want = F.linear(y, sd["out.weight"], sd["out.bias"])
+            torch.testing.assert_close(mlp(x), want, atol=1e-5, rtol=1e-5)
+
+
+def test_gru_cell_is_dreamerv2s_with_update_bias_minus_one_and_keras_epsilon(one_thread):
+    """N1 (update bias default), N2 (concat order), N8 (LayerNorm epsilon): nets.GRUCell's
+    documented ``LN(W [x, h] + b)`` (eps 1e-3), ``tanh(sigmoid(r) * c)``,
+    ``u = sigmoid(update - 1)``, ``h' = u * cand + (1 - u) * h``. The existing tests pass
+    -1 explicitly, or compare the fused loop with this same module (N1, N8 died there only by
+    the bf16 tolerance)."""
+    import torch.nn.functional as F
+
+    from mtd.model.nets import GRUCell
+
+    torch.manual_seed(0)
+    gru = GRUCell(5, 8)
+    with torch.no_grad():
+        gru.norm.weight.mul_(0.05)  # small LayerNorm outputs: the epsilon and bias show
+        gru.norm.bias.copy_(0.1 * torch.randn(24))
+        x, h = torch.randn(4, 5), torch.randn(4, 8)
+        parts = F.layer_norm(F.linear(torch.cat([x, h], -1), gru.linear.weight, gru.linear.bias),
+                             (24,), gru.norm.weight, gru.norm.bias, 1e-3)
+        r, c, u = parts.chunk(3, -1)
+        cand, u = torch.tanh(torch.sigmoid(r) * c), torch.sigmoid(u - 1.0)
+        torch.testing.assert_close(gru(x, h), u * cand + (1 - u) * h, atol=1e-6, rtol=1e-5)
+
+
+def test_init_weights_zeroes_every_bias(one_thread):
+    """N7 (nets docstring: Glorot-uniform weights, zero biases, Keras' defaults)."""
+    from mtd.model.nets import MLP, init_weights
+
+    torch.manual_seed(0)
+    mlp = MLP(7, 3, layers=2, units=5)
+    init_weights(mlp)
+    biases = [m.bias for m in mlp.modules() if isinstance(m, torch.nn.Linear)]
+    assert len(biases) == 3 and all(torch.equal(b, torch.zeros_like(b)) for b in biases)

@@ -342,3 +342,30 @@ def test_failed_runs_and_mixed_budgets_or_seeds_are_marked(tmp_path):
     assert "strategies cpa mix runs of different budgets" in md
     assert "strategies cpa hold several runs of one seed" in md
     assert "nr mix runs of different budgets" not in md
+
+
+def test_evaluation_episodes_are_cut_at_the_step_limit_too(tmp_path):
+    """RP7 (report docstring / load_run: a run is scored over the episodes that ended by
+    ``steps``; summary.json cuts its eval block the same way)."""
+    from mtd import report, runlog
+
+    write_synthetic_run(tmp_path / "r", "cpa", 0, 6, eval_episodes=3, finished=None)
+    last = runlog.read_stats(tmp_path / "r" / runlog.STATS)[-1]["env_step"]  # evals end here
+    assert len(report.load_run(tmp_path / "r").evals) == 3
+    run = report.load_run(tmp_path / "r", steps=last - 1)
+    assert run.evals == [] and run.eval_result is None
+    assert 0 < len(run.train) < 6
+
+
+def test_score_of_the_mean_assigned_rates(tmp_path):
+    """RP8: ``score_of_mean_assigned_rates`` is the Crafter score of the seed-mean Assigned
+    rates (and differs from that of the Overall rates)."""
+    from mtd import metrics, report
+
+    for seed in (0, 1):
+        write_synthetic_run(tmp_path / f"ac-seed{seed}", "ac", seed, 30)
+    runs, agg, _ = report.build_report([tmp_path])
+    a = agg["ac"]
+    mean_assigned = np.mean([r.result["assigned_rates"] for r in runs], 0)
+    assert a["score_of_mean_assigned_rates"] == pytest.approx(metrics.crafter_score(mean_assigned))
+    assert a["score_of_mean_assigned_rates"] != pytest.approx(a["score_of_mean_overall_rates"])

@@ -388,3 +388,37 @@ def test_a_custom_set_without_pafc_is_warned_once_before_any_run(capsys):
     err = capsys.readouterr().err
     assert err.count("warning: custom strategy NaFc does not replay PaFc") == 1, err
     assert err.count("\n") == 1
+
+
+def test_a_run_directory_holding_only_a_launch_lock_is_a_new_run(tmp_path):
+    """S3 (run_state: a folder left by a launch that stopped before writing run.json, i.e.
+    empty but for ``launch.lock``, is ``new``; anything else in it stops the sweep)."""
+    from mtd.sweep import RunSpec, SweepError, run_state
+
+    spec = RunSpec("cpa", 0, tmp_path / "cpa-seed0")
+    spec.path.mkdir()
+    assert run_state(spec, 1000, "test", {}) == "new"
+    (spec.path / "launch.lock").write_text("")
+    assert run_state(spec, 1000, "test", {}) == "new"
+    (spec.path / "notes.txt").write_text("x")
+    with pytest.raises(SweepError, match="not a run directory"):
+        run_state(spec, 1000, "test", {})
+
+
+def test_a_launch_that_exits_0_without_a_finished_summary_counts_as_failed(tmp_path):
+    """S8 (_finish: "exited 0 without a finished summary.json" is a failure; only exit 0 with
+    ``finished: true`` is finished)."""
+    import types
+
+    from test_runlog import write_synthetic_run
+
+    from mtd.sweep import RunSpec, _finish
+
+    lines = []
+    for finished, want in ((None, "failed: exited 0"), (False, "failed: exited 0"),
+                           (True, "finished")):
+        spec = RunSpec("nr", 0, tmp_path / f"nr-{finished}")
+        write_synthetic_run(spec.path, "nr", 0, 3, finished=finished)
+        spec.proc = types.SimpleNamespace(returncode=0)
+        _finish(spec, tmp_path / "logs", lines.append)
+        assert spec.result.startswith(want), (finished, spec.result)

@@ -153,3 +153,49 @@ def test_a_task_completed_in_one_episode_completes_again_in_the_next():
             obs, r, term, trunc, info = env.step(a)
         assert info["task_completed"].tolist() == [True, False, False, False]
         assert r == 1.0 and int(np.argmax(obs["task"])) != 0  # and it reassigns
+
+
+def test_tiny_every_episode_gets_the_full_time_limit():
+    """T1: reset zeroes the step counter."""
+    env = TinyMultiTask(length=3)
+    for _ in range(2):
+        env.reset(seed=0)
+        assert [env.step(0)[3] for _ in range(3)] == [False, False, True]
+
+
+def test_tiny_completing_every_task_on_the_last_step_terminates_without_truncation():
+    """T2: the last open task completed exactly at the time limit: terminated, not truncated."""
+    env = TinyMultiTask(num_tasks=2, grid=3, length=4)
+    env.reset(seed=1)
+    for a in (UP, LEFT, RIGHT, RIGHT):  # (0,0) then (0,2); the 4th step reaches the limit
+        obs, r, term, trunc, info = env.step(a)
+    assert term and not trunc
+
+
+def test_tiny_touched_object_disappears_and_pays_only_once():
+    """T3 (the object disappears), T5 (reward 1.0 at the completion only: standing on the
+    cell again pays nothing)."""
+    env = TinyMultiTask(num_tasks=4, grid=5, length=50, assignment=np.eye(4)[0])
+    env.reset(seed=0)
+    for a in (UP, UP, LEFT, LEFT):
+        obs, r, term, trunc, info = env.step(a)
+    assert r == 1.0 and info["task_completed"][0]
+    obs, r, term, trunc, info = env.step(UP)  # against the wall: stays on object 0's cell
+    assert r == 0.0 and not info["task_rewards"].any() and not info["task_completed"].any()
+    obs, *_ = env.step(RIGHT)  # off the cell: it shows the background, no object colour
+    c = 64 // 5
+    assert (obs["image"][:c, :c] == 30).all()
+
+
+def test_tiny_agent_stays_inside_the_room():
+    """T4: moves are clipped to the grid x grid room."""
+    env = TinyMultiTask(num_tasks=1, grid=5)
+    env.reset(seed=0)
+    for _ in range(4):  # from the centre (2, 2): two steps reach the bottom wall
+        obs, *_ = env.step(DOWN)
+    for _ in range(4):
+        obs, *_ = env.step(RIGHT)
+    c = 64 // 5
+    rows, cols = np.nonzero((obs["image"] == 255).all(-1))
+    assert (rows.min() // c, cols.min() // c) == (4, 4)
+    assert rows.min() == 4 * c + 2 and cols.min() == 4 * c + 2  # the whole square is drawn

@@ -146,7 +146,7 @@ def _finished(run_dir: Path) -> bool:
     """Whether the run's summary.json says it finished (a damaged one: not finished)."""
     try:
         summary = runlog._read_json(run_dir / "summary.json")
-    except runlog.RunDirError:
+    except (runlog.RunDirError, OSError):
         return False
     return isinstance(summary, dict) and summary.get("finished") is True
 

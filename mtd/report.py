@@ -541,7 +541,7 @@ def write_report(paths: Sequence[str | Path], out: str | Path, steps: int | None
 
 def _plot_files(plots: Mapping) -> set[str]:
     """The file names a report.json's ``plots`` lists."""
-    names = {v for k, v in plots.items() if isinstance(v, str)}
+    names = {v for v in plots.values() if isinstance(v, str)}
     curves = plots.get("curves")
     if isinstance(curves, Mapping):
         names |= {v for v in curves.values() if isinstance(v, str)}
@@ -591,7 +591,8 @@ def main(argv: list[str] | None = None) -> int:
     width = max([8, *map(len, data["strategies"])])
     for name, s in sorted(data["strategies"].items(),
                           key=lambda kv: -kv[1]["overall_score_mean"]):
-        print(f"  {name:<{width}} Overall {_pm(s['overall_score_mean'], s['overall_score_std']):<18}"
+        overall = _pm(s["overall_score_mean"], s["overall_score_std"])
+        print(f"  {name:<{width}} Overall {overall:<18}"
               f" Assigned {_pm(s['assigned_score_mean'], s['assigned_score_std'])}")
     return 0
 

@@ -85,7 +85,8 @@ def reset_seconds_subprocess(resets: int, disable_numba: bool) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparser("env", __doc__)
-    parser.add_argument("--steps", type=int, default=20000, help="env steps timed for each of the plain and wrapped env")
+    parser.add_argument("--steps", type=int, default=20000,
+                        help="env steps timed for each of the plain and wrapped env")
     parser.add_argument("--block", type=int, default=500,
                         help="steps per timed block (plain and wrapped envs alternate)")
     parser.add_argument("--resets", type=int, default=10, help="resets timed (median)")

@@ -105,7 +105,7 @@ def test_final_updates_follow_the_steps_granted_past_the_budget():
 
 def test_a_grant_that_crosses_the_prefill_stops_at_the_buffer():
     """Ready during the prefill (the first episodes reported), the allowance was the whole
-    budget: one grant of 901 steps put the learner 180 updates behind against a buffer of 4.
+    budget: one grant of 901 steps put the learner 180 updates behind where the buffer allows 9.
     Now it is the rest of the prefill and the buffer, as after the prefill."""
     lim = RateLimiter(train_every=5, prefill=100, budget=1000, inserts=99, ready=True)
     assert lim.insert_allowance() == 1 + (lim.buffer() + 1) * 5 - 1 == 25

@@ -261,3 +261,49 @@ def test_laptop_preset_keeps_the_papers_value_for_every_key_it_does_not_list():
         for key, value in values.items():
             if key not in (listed.get(section) or {}):
                 assert laptop[section][key] == value, f"{section}.{key}"
+
+
+def test_kl_balance_outside_0_1_is_refused():  # mutant C4
+    for bad in ("loss.kl_balance=1.5", "loss.kl_balance=-0.1"):
+        with pytest.raises(ConfigError, match=r"'loss.kl_balance' must lie in \[0, 1\]"):
+            load_config("test", [bad])
+    for ok in ("loss.kl_balance=0", "loss.kl_balance=1"):
+        load_config("test", [ok])
+
+
+def test_learner_threads_wins_over_learner_cpus_when_set():  # mutant C7
+    from mtd.config import learner_threads
+
+    run = load_config("test", ["run.learner_cpus=4", "run.learner_threads=1"]).run
+    assert learner_threads(run) == 1
+
+
+def test_config_to_dict_is_plain_yaml_and_lists():  # mutant C8
+    d = config_to_dict(load_config("paper"))
+    assert d["model"]["encoder_kernels"] == [4, 4, 4, 4]
+    assert type(d["model"]["encoder_kernels"]) is list and type(d["env"]["size"]) is list
+    # what run.json / a sweep compares: the dict survives a safe YAML (and JSON) round trip
+    assert yaml.safe_load(yaml.safe_dump(d)) == d
+    assert config_from_dict(d) == load_config("paper")
+
+
+@pytest.mark.parametrize("override", ["optim.model_lr=true", "loss.kl_scale=false"])
+def test_a_bool_is_not_a_float(override):  # mutant C10
+    with pytest.raises(ConfigError, match="expects float"):
+        load_config("test", [override])
+
+
+def test_prefill_zero_is_allowed():  # mutant C11
+    assert load_config("test", ["replay.prefill=0"]).replay.prefill == 0
+
+
+def test_an_empty_kernel_list_is_a_config_error():  # mutant C12
+    with pytest.raises(ConfigError, match="'model.encoder_kernels' must be a non-empty list"):
+        load_config("test", ["model.encoder_kernels=[]"])
+
+
+def test_range_boundaries():  # mutants C1, C3 (killed today only by the messages' bracket text)
+    assert load_config("test", ["behavior.lambda_=1"]).behavior.lambda_ == 1.0
+    assert load_config("test", ["behavior.horizon=2"]).behavior.horizon == 2
+    with pytest.raises(ConfigError, match="ratio_tolerance"):
+        load_config("test", ["run.ratio_tolerance=1"])

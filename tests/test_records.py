@@ -284,3 +284,48 @@ def test_decode_refuses_an_array_payload_with_extra_bytes():  # mutant D7
     data = framed(raw + b"\x00")
     with pytest.raises(RecordError, match="needs 6 bytes, has 7"):
         decode(data)
+
+
+def _builder_obs(task, k=3):
+    return {"image": np.full((4, 4, 3), task, np.uint8), "task": np.eye(k, dtype=np.float32)[task]}
+
+
+def _builder_info(reward, completed):
+    return {"task_rewards": np.asarray(reward, np.float32),
+            "task_completed": np.asarray(completed, bool)}
+
+
+def test_builder_entries_follow_dreamers_convention():  # mutants R1, R3, R4, R5, R7
+    b = EpisodeBuilder()
+    # a reset info with values (an env that reports them) must not leak into entry 0
+    b.reset(_builder_obs(0), _builder_info([1, 0, 0], [True, False, False]))
+    b.step(5, _builder_obs(0), _builder_info([0.5, 0, 0], [False, False, False]), False)
+    # task 0 completed: the next task (2) is assigned from this entry on
+    b.step(7, _builder_obs(2), _builder_info([1, 0, 0], [True, False, False]), False)
+    b.step(3, _builder_obs(2), _builder_info([0, 0, -1], [False, False, False]), True)  # death
+    rec = b.finish()
+    assert validate(rec) == 3
+    assert rec["action"].tolist() == [0, 5, 7, 3]
+    assert rec["assigned"].tolist() == [0, 0, 2, 2]  # obs["task"] of the entry itself
+    np.testing.assert_array_equal(rec["task_reward"],
+                                  [[0, 0, 0], [0.5, 0, 0], [1, 0, 0], [0, 0, -1]])
+    assert rec["task_completed"].tolist() == [[False] * 3, [False] * 3,
+                                              [True, False, False], [False] * 3]
+    assert rec["is_first"].tolist() == [True, False, False, False]
+    assert rec["is_last"].tolist() == [False, False, False, True]
+    assert rec["is_terminal"].tolist() == [False, False, False, True]
+    assert rec["image"][:, 0, 0, 0].tolist() == [0, 0, 2, 2]
+
+
+def test_builder_is_clear_after_finish():  # mutant R6
+    b = EpisodeBuilder()
+    b.reset(_builder_obs(0))
+    b.step(1, _builder_obs(0), _builder_info([0, 0, 0], [False] * 3), False)
+    assert len(b.finish()["action"]) == 2
+    assert len(b) == 0
+    with pytest.raises(RuntimeError, match="reset"):
+        b.step(1, _builder_obs(0), _builder_info([0, 0, 0], [False] * 3), False)
+    b.reset(_builder_obs(1))
+    b.step(2, _builder_obs(1), _builder_info([0, 0, 0], [False] * 3), True)
+    rec = b.finish()
+    assert rec["action"].tolist() == [0, 2] and rec["is_first"].tolist() == [True, False]

@@ -133,3 +133,29 @@ def test_the_first_reported_episode_makes_the_limiter_ready_without_the_learner(
 
     # the learner may be 4 updates behind (then 5 are owed): prefill 10 + 5 * 5 - 1 = 34 steps
     assert asyncio.run(scenario()) == ([20, 8, 6], True, False, 34)
+
+
+def test_grants_round_up_to_whole_actor_steps_and_may_pass_the_budget():
+    """C3: a grant is a whole number of the actor's env steps, rounded up: with 10 steps left
+    and 4 envs an actor gets 12 (rounding down gave 8, then 0 with 2 steps left: the actor
+    quit and the budget was never reached)."""
+    async def scenario():
+        c = Coordinator(train_every=5, prefill=0, budget=10, tolerance=0.05)
+        assert await c.acquire_steps(16, 4) == 12
+        assert await c.acquire_steps(16, 4) == 0
+        assert c.status()["env_steps"] == 12
+
+    asyncio.run(scenario())
+
+
+def test_episode_lines_carry_the_env_step_they_were_reported_at():
+    """C6: stats.jsonl's env_step is the coordinator's insert count when the line came in."""
+    async def scenario():
+        c = Coordinator(train_every=5, prefill=10, budget=100, tolerance=0.05)
+        await c.acquire_steps(8, 4)
+        await c.report_episodes([{"length": 3, "env_step": -1}])
+        await c.acquire_steps(4, 4)
+        await c.report_episodes([{"length": 4}, {"length": 5, "mode": "eval"}])
+        return c.drain_episodes()
+
+    assert [line["env_step"] for line in asyncio.run(scenario())] == [8, 12, 12]

@@ -429,3 +429,43 @@ def test_summary_cuts_the_evaluation_episodes_at_the_step_budget_too(tmp_path):
     assert s["episodes"] == 1
     assert s["eval"]["episodes"] == 1 and s["eval"]["overall_rates"] == {"a": 0.0, "b": 0.0}
     assert json.loads((run / runlog.SUMMARY).read_text())["eval"]["episodes"] == 1
+
+
+def test_atomic_write_fsyncs_the_file_before_the_rename(tmp_path, monkeypatch):
+    """T1: the data is fsynced before os.replace (a rename of unsynced data can leave an
+    empty file after a crash)."""
+    import stat
+
+    from mtd import atomic
+
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):
+        events.append("file" if stat.S_ISREG(os.fstat(fd).st_mode) else "dir")
+        real_fsync(fd)
+
+    def replace(src, dst):
+        events.append("replace")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    atomic.atomic_write_bytes(tmp_path / "f.bin", b"data")
+    assert events.index("file") < events.index("replace")
+    assert (tmp_path / "f.bin").read_bytes() == b"data"
+
+
+def test_atomic_write_names_its_temp_file_for_the_stale_file_scan(tmp_path, monkeypatch):
+    """T3: the temporary file is a hidden ``.<name>.*.tmp`` beside the target: the learner
+    deletes what a killed save left by globbing ``.*.tmp`` (a visible name escaped it)."""
+    from mtd import atomic
+
+    seen = []
+    real = os.replace
+    monkeypatch.setattr(os, "replace", lambda src, dst: (seen.append(Path(src)), real(src, dst)))
+    atomic.atomic_write_bytes(tmp_path / "latest.ckpt", b"x")
+    (tmp,) = seen
+    assert tmp.parent == tmp_path and tmp.name.startswith(".latest.ckpt.")
+    assert tmp.match(".*.tmp")  # what Learner.__init__'s cleanup globs
+    assert not list(tmp_path.glob(".*.tmp"))  # and none left after a write

@@ -617,3 +617,73 @@ def test_repeated_sigterms_keep_the_clean_stop_and_a_second_ctrl_c_exits():
         with pytest.raises(KeyboardInterrupt):
             signal.raise_signal(signal.SIGINT)
     assert signal.getsignal(signal.SIGTERM) != flag._handle  # handlers restored
+
+
+def test_env_actors_deal_episodes_round_robin_from_their_own_shard():
+    """A3 / A4: each episode goes to the next shard, and actor i starts at shard i % shards
+    (every actor starting at shard 0, or never moving on, fills one shard and starves the
+    rest). Plain Python: handles stand in for the shards."""
+    import types
+
+    from mtd.runtime.actors import EnvActor
+
+    cfg = load_config("test")
+    spec = env_spec(cfg)
+    got = []
+    shards = [_Handle(add=lambda data, i=i: got.append(i)) for i in range(3)]
+    actor = EnvActor(1, config_to_dict(cfg), spec, _Handle(report_episodes=lambda lines: None),
+                     shards, seed=0, max_pending=10**6)
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    items = [types.SimpleNamespace(
+        record=random_episode(rng, k=len(spec["task_names"]), max_steps=5), info={})
+        for _ in range(5)]
+    actor._send(items[:2])
+    actor._send(items[2:])
+    assert got == [1, 2, 0, 1, 2]
+
+
+def test_the_learners_batch_split_follows_the_shard_sizes():
+    """A5: _split shares a batch in proportion to what each shard holds (uniform windows over
+    all shards), not evenly among the non-empty ones."""
+    import numpy as np
+
+    from mtd.runtime.actors import _split
+
+    shares = np.array(_split(40_000, [1, 3, 0], np.random.default_rng(0)))
+    assert shares.sum() == 40_000 and shares[2] == 0
+    assert abs(shares[1] / shares[0] - 3) < 0.2
+
+
+def test_a_constructor_error_raised_while_handling_another_is_named_by_the_last():
+    """D1: a chained traceback ("During handling of the above exception ...") holds two error
+    lines; the one the constructor raised is the last."""
+    import traceback
+
+    from ray._private.utils import format_error_message
+    from ray.exceptions import ActorDiedError, RayTaskError
+
+    from mtd.runtime.driver import _first_line
+
+    try:
+        try:
+            raise KeyError("shard_dir")
+        except KeyError:
+            raise FileExistsError(17, "File exists", "/runs/x/replay")
+    except FileExistsError as exc:
+        tb = format_error_message(traceback.format_exc(), task_exception=True)
+        err = ActorDiedError(RayTaskError("__init__", tb, exc,
+                                          proctitle="ray::ShardActor.__init__"))
+    assert _first_line(err) == ("ActorDiedError: ShardActor died in its constructor, which "
+                                "raised FileExistsError: [Errno 17] File exists: "
+                                "'/runs/x/replay'")
+
+
+def test_replay_figures_sum_over_the_shards():
+    """D2: summary.json's replay_per_variation adds the shards' counts per key."""
+    from mtd.runtime.driver import _sum_dicts
+
+    assert _sum_dicts([{"a": 1, "b": 2}, {"a": 3}, {}, {"b": 5, "c": 1}]) == {
+        "a": 4, "b": 7, "c": 1}
+    assert _sum_dicts([]) == {}

@@ -245,24 +245,9 @@ def test_builder_errors():
         b.finish()
 
 
-def _small_record(n=3, k=2):
-    rec = {
-        "image": np.zeros((n, 4, 4, 3), np.uint8),
-        "action": np.zeros(n, np.int64),
-        "assigned": np.zeros(n, np.int16),
-        "task_reward": np.zeros((n, k), np.float32),
-        "task_completed": np.zeros((n, k), bool),
-        "is_first": np.eye(1, n, 0, bool)[0],
-        "is_last": np.eye(1, n, n - 1, bool)[0],
-        "is_terminal": np.zeros(n, bool),
-    }
-    validate(rec)
-    return rec
-
-
 @pytest.mark.parametrize("key", ["policy_version", "episode_key"])
 def test_validate_refuses_an_optional_field_of_the_wrong_dtype(key):  # mutant D10
-    rec = _small_record()
+    rec = random_record(n=3, k=2)
     rec[key] = np.asarray(3, np.int64)
     validate(rec)
     rec[key] = np.asarray(3, np.int32)

@@ -630,31 +630,15 @@ def test_module_exports():
     assert sampler.MAX_ROUNDS >= 16 and sampler.OVERDRAW >= 1
 
 
-def _steps_episode(n_steps: int, k: int = 3, seed: int = 0) -> dict:
-    """A valid record of ``n_steps`` env steps (N = n_steps + 1), nothing completed, truncated."""
-    rng = np.random.default_rng(seed)
-    n = n_steps + 1
-    return {
-        "image": rng.integers(0, 256, (n, 4, 4, 3), dtype=np.uint8),
-        "action": np.r_[0, rng.integers(0, 17, n - 1)].astype(np.int64),
-        "assigned": np.zeros(n, np.int16),
-        "task_reward": np.zeros((n, k), np.float32),
-        "task_completed": np.zeros((n, k), bool),
-        "is_first": np.r_[True, np.zeros(n - 1, bool)],
-        "is_last": np.r_[np.zeros(n - 1, bool), True],
-        "is_terminal": np.zeros(n, bool),
-    }
-
-
 def test_a_shard_filled_exactly_to_its_capacity_evicts_nothing():
     """SH1: eviction happens *beyond* capacity_steps (shard docstring, design 8 "up to its
     capacity"), not when the shard is exactly full."""
     shard = ReplayShard(30)
-    for i in range(3):
-        shard.add(_steps_episode(9, seed=i))  # 10 entries each
+    for _ in range(3):
+        shard.add(fixed_episode([0] * 10, [], 3))  # 10 entries each
     assert shard.num_steps == 30 and shard.episode_ids() == [0, 1, 2]
     assert shard.stats()["evicted"] == 0
-    shard.add(_steps_episode(0, seed=3))  # one entry more: the oldest goes
+    shard.add(fixed_episode([0], [], 3))  # one entry more: the oldest goes
     assert shard.episode_ids() == [1, 2, 3] and shard.num_steps == 21
     assert shard.stats()["evicted"] == 1
 
@@ -663,7 +647,7 @@ def test_nbytes_counts_only_the_stored_episodes_after_evictions():
     """SH14: ``nbytes`` / stats()["nbytes"] are the bytes of the stored record arrays."""
     shard = ReplayShard(25)
     for i in range(6):
-        shard.add(_steps_episode(4 + i, seed=i))
+        shard.add(fixed_episode([0] * (5 + i), [], 3))
     assert shard.stats()["evicted"] > 0
     want = sum(shard.episode(e)[key].nbytes for e in shard.episode_ids() for key in REQUIRED)
     assert shard.nbytes == want and shard.stats()["nbytes"] == want
@@ -684,4 +668,4 @@ def test_a_directory_with_an_episode_files_name_is_ignored(tmp_path):
         warnings.simplefilter("error")
         shard = ReplayShard(100, directory=tmp_path)
     assert shard.stats()["skipped_files"] == 0
-    assert shard.add(_steps_episode(3)) == 0
+    assert shard.add(fixed_episode([0] * 4, [], 3)) == 0

@@ -354,16 +354,18 @@ def test_patch_conv_equals_conv2d(monkeypatch):
 
 
 @pytest.mark.parametrize("channels_last", [False, True])
-@pytest.mark.parametrize("size,kernel,stride", [(7, 4, 2), (5, 5, 2), (4, (4, 3), (2, 1))])
+@pytest.mark.parametrize("size,kernel,stride,out", [
+    (7, 4, 2, 5), (5, 5, 2, 5), (4, (4, 3), (2, 1), 5),
+    (7, 6, 2, 3), (6, (4, 3), (2, 1), 2), (7, 5, 2, 3)])  # few channels: sub-pixel forward
 def test_conv_transpose_gradients_equal_the_stock_module(channels_last, size, kernel, stride,
-                                                         monkeypatch):
+                                                         out, monkeypatch):
     from mtd.model import nets
     from mtd.model.nets import ConvTranspose2d
 
     torch.manual_seed(0)
     fmt = torch.channels_last if channels_last else torch.contiguous_format
-    ref = torch.nn.ConvTranspose2d(6, 5, kernel, stride=stride)
-    ours = ConvTranspose2d(6, 5, kernel, stride=stride)
+    ref = torch.nn.ConvTranspose2d(6, out, kernel, stride=stride)
+    ours = ConvTranspose2d(6, out, kernel, stride=stride)
     ours.load_state_dict(ref.state_dict())
     assert list(ours.state_dict()) == ["weight", "bias"]
     x = torch.randn(3, 6, size, size).contiguous(memory_format=fmt)
@@ -371,13 +373,21 @@ def test_conv_transpose_gradients_equal_the_stock_module(channels_last, size, ke
     windows = []  # which backward ran: the window products for inputs of <= 25 pixels
     real = nets._window_backward
     monkeypatch.setattr(nets, "_window_backward", lambda *a: windows.append(1) or real(*a))
+    subpixel = []  # which forward ran: one stride-1 convolution for few output channels
+    real_sub = nets._subpixel_forward
+    monkeypatch.setattr(nets, "_subpixel_forward", lambda *a: subpixel.append(1) or real_sub(*a))
+    small = size * size <= nets.WINDOW_PIXELS
+    kh, kw = (kernel, kernel) if isinstance(kernel, int) else kernel
+    sh, sw = (stride, stride) if isinstance(stride, int) else stride
+    takes_subpixel = not small and out <= nets.SUBPIXEL_CHANNELS and kh % sh == kw % sw == 0
     grads = []
     for mod in (ref, ours):
         xi = x.clone().requires_grad_()
         y = mod(xi)
         y.backward(g)
         grads.append((y.detach(), xi.grad, mod.weight.grad, mod.bias.grad))
-    assert len(windows) == (size * size <= nets.WINDOW_PIXELS)
+    assert len(windows) == small
+    assert len(subpixel) == takes_subpixel
     for a, b in zip(*grads):
         torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-5)
     forwards = []  # which forward ran under bf16: the product + overlap-add for <= 25 pixels
@@ -385,7 +395,8 @@ def test_conv_transpose_gradients_equal_the_stock_module(channels_last, size, ke
     monkeypatch.setattr(nets, "_window_forward",
                         lambda *a: forwards.append(1) or real_forward(*a))
     _assert_bf16_gradients_close(ours, x, g, grads[0][1:])
-    assert len(forwards) == (size * size <= nets.WINDOW_PIXELS)
+    assert len(forwards) == small
+    assert len(subpixel) == 2 * takes_subpixel
     with torch.autocast("cpu", dtype=torch.bfloat16):
         yb = ours(x.clone().requires_grad_())
     want = grads[0][0]

@@ -437,6 +437,9 @@ class _ConvTransposeFn(torch.autograd.Function):
         if _window_forward_applies(x, mod):
             return _conv_forward(ctx, x, weight, bias, mod, lambda x, w, b: _window_forward(
                 x, w, b, mod.stride))
+        if _subpixel_applies(mod):
+            return _conv_forward(ctx, x, weight, bias, mod, lambda x, w, b: _subpixel_forward(
+                x, w, b, mod.stride))
         return _conv_forward(ctx, x, weight, bias, mod, lambda x, w, b: F.conv_transpose2d(
             x, w, b, mod.stride, mod.padding, mod.output_padding, mod.groups, mod.dilation))
 
@@ -492,6 +495,43 @@ def _window_forward(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | 
     wm = weight.permute(0, 2, 3, 1).reshape(Ci, kh * kw * Co)
     windows = (xl @ wm).view(N, H, W, kh, kw, Co)
     return fused.overlap_add(windows, tuple(stride), bias).permute(0, 3, 1, 2)
+
+
+SUBPIXEL_CHANNELS = 4  # transposed convolutions to at most this many channels: _subpixel_forward
+
+
+def _subpixel_applies(mod: nn.ConvTranspose2d) -> bool:
+    (kh, kw), (sh, sw) = mod.kernel_size, mod.stride
+    return (mod.out_channels <= SUBPIXEL_CHANNELS and kh % sh == 0 and kw % sw == 0
+            and mod.groups == 1 and tuple(mod.padding) == (0, 0)
+            and tuple(mod.dilation) == (1, 1) and tuple(mod.output_padding) == (0, 0))
+
+
+def _subpixel_forward(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
+                      stride) -> torch.Tensor:
+    """An unpadded transposed convolution whose kernel is a multiple ``m`` of its stride ``s``
+    as one stride-1 convolution to ``s * s`` times the channels and a depth-to-space copy:
+    output pixel ``(s i + p, s j + q)`` takes the ``m x m`` taps ``W[..., p + s a, q + s b]``
+    at input pixels ``(i - a, j - b)``, a convolution with padding ``m - 1`` per phase
+    ``(p, q)``. The same products as oneDNN's transposed kernel in another order (float32
+    sums, one rounding). oneDNN runs that kernel slowly for few output channels: the paper
+    decoder's last layer (48 -> 3, 30x30 -> 64x64, 800 images) took 113 ms in bf16 against
+    38 ms this way, 218-227 against 85-88 ms in float32 (AMD EPYC, docs/model.md, item 27);
+    for 48 output channels (its 96 -> 48 layer) this way was slower (184 against 160 ms), hence
+    :data:`SUBPIXEL_CHANNELS`. Only the forward: the backward keeps oneDNN's transposed
+    kernels (the sub-pixel weight gradient was 10x slower). Returns the output channels_last."""
+    N = x.shape[0]
+    Ci, Co, kh, kw = weight.shape
+    sh, sw = stride
+    mh, mw = kh // sh, kw // sw
+    # wsub[(p, q, c), ci, u, v] = W[ci, c, p + s (m - 1 - u), q + s (m - 1 - v)]
+    wsub = (weight.view(Ci, Co, mh, sh, mw, sw).flip(2, 4).permute(3, 5, 1, 0, 2, 4)
+            .reshape(sh * sw * Co, Ci, mh, mw).contiguous(memory_format=torch.channels_last))
+    y = F.conv2d(x, wsub, None if bias is None else bias.repeat(sh * sw), 1, (mh - 1, mw - 1))
+    Hp, Wp = y.shape[2:]
+    out = (y.permute(0, 2, 3, 1).reshape(N, Hp, Wp, sh, sw, Co).permute(0, 1, 3, 2, 4, 5)
+           .reshape(N, Hp * sh, Wp * sw, Co))
+    return out.permute(0, 3, 1, 2)
 
 
 def _window_backward(g: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, stride,

@@ -11,6 +11,7 @@ import torch
 from mtd.config import load_config
 from mtd.model import Agent, Policy, random_batch
 from mtd.model.batch import BATCH_KEYS
+from mtd.model.nets import OneHotStates
 from mtd.model.precision import cpu_has_bf16
 
 
@@ -196,8 +197,10 @@ def test_adam_uses_tensorflows_epsilon(tmp_path):
 
 
 def test_imagination_bootstraps_from_the_slow_critic_and_the_real_continue(monkeypatch):
-    from mtd.model import behavior
+    from mtd.model import behavior, fused
     from mtd.model import losses as L
+
+    monkeypatch.setattr(fused, "MIN_ELEMENTS", 0)  # the one-hot states at this size too
 
     agent = _agent("behavior.horizon=4")
     agent.train_step(_batch())
@@ -220,7 +223,8 @@ def test_imagination_bootstraps_from_the_slow_critic_and_the_real_continue(monke
     b = _batch(seed=3)
     b["cont"][b["mask"] > 0] = np.random.default_rng(0).integers(0, 2, int(b["mask"].sum()))
     agent.train_step(b)
-    inp, gamma = seen["inp"], agent.cfg.behavior.discount
+    assert isinstance(seen["inp"], OneHotStates)  # on CPU: z as its classes (nets.OneHotLinear)
+    inp, gamma = seen["inp"].full(), agent.cfg.behavior.discount
     assert inp.shape[0] == 5 and seen["discount"].shape[0] == 4
     with torch.no_grad():
         slow = agent.slow_critic(inp).squeeze(-1).float()
@@ -907,13 +911,15 @@ def test_run_compile_compiles_the_recurrent_steps_and_matches_eager(monkeypatch,
         torch._dynamo.reset()
 
 
-def test_actor_and_critic_losses_match_the_documented_formulas(monkeypatch):
+@pytest.mark.parametrize("onehot", [False, True])
+def test_actor_and_critic_losses_match_the_documented_formulas(onehot, monkeypatch):
     """docs/model.md / behavior.py: r_t, d_t = gamma * P(cont | s_t) (d_0 = gamma * real cont),
     R_t = r_t + d_t ((1 - 0.95) v_{t+1} + 0.95 R_{t+1}), R_H = v_H (slow critic),
     w_t = prod_{k<t} d_k; actor on states 0..H-2 with a_t and sg(R_{t+1} - v_t),
-    critic on states 0..H-1 against R_t, both weighted by w_t."""
+    critic on states 0..H-1 against R_t, both weighted by w_t. ``onehot``: the imagined
+    states kept as OneHotStates (the size threshold lowered), else as one tensor."""
     import mtd.model.agent as agent_mod
-    from mtd.model import Agent, behavior, random_batch
+    from mtd.model import Agent, behavior, fused, random_batch
 
     K, A, IMG = 3, 5, (32, 32, 3)
     cfg = load_config("test", ["model.encoder_kernels=[4,4,4]", "model.decoder_kernels=[5,6,6]",
@@ -945,11 +951,15 @@ def test_actor_and_critic_losses_match_the_documented_formulas(monkeypatch):
         return seen["inp"], seen["actions"]
 
     monkeypatch.setattr(behavior, "imagine", imagine)
+    if onehot:
+        monkeypatch.setattr(fused, "MIN_ELEMENTS", 0)
     actor_loss, critic_loss, _ = behavior.imagine_and_losses(
         agent.wm, agent.actor, agent.critic, agent.slow_critic, h, z, task, cont, cfg,
         torch.Generator().manual_seed(0), agent.precision)
 
-    inp, actions = seen["inp"].float(), seen["actions"]
+    assert isinstance(seen["inp"], OneHotStates) == onehot
+    inp = seen["inp"].full() if onehot else seen["inp"]  # the losses below: on the tensor
+    inp, actions = inp.float(), seen["actions"]
     H, F, gamma, lam, eta = cfg.behavior.horizon, h.shape[1] + z.shape[1], 0.99, 0.95, 3e-3
     assert inp.shape[0] == H + 1 and actions.shape[0] == H
     with torch.no_grad():

@@ -15,7 +15,8 @@ from mtd.model import Agent, kernel_cache, random_batch
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
-MODULES = ("image_kernels", "layout_kernels", "ln_elu_kernels", "loop_kernels", "step_kernels")
+MODULES = ("image_kernels", "layout_kernels", "ln_elu_kernels", "loop_kernels", "onehot_kernels",
+           "step_kernels")
 
 
 def _cached_dispatchers():
@@ -61,8 +62,10 @@ def test_training_and_acting_pass_only_listed_signatures(monkeypatch):
             for sig in d.overloads}
     assert {(m, k) for m, k, _ in used} >= {("ln_elu_kernels", "backward"),
                                             ("loop_kernels", "gru_back"),
-                                            ("step_kernels", "sample_onehot_bf16"),
-                                            ("step_kernels", "gru_gates")}
+                                            ("step_kernels", "sample_bf16"),
+                                            ("step_kernels", "gru_gates"),
+                                            ("onehot_kernels", "gather_add"),
+                                            ("onehot_kernels", "scatter_rows")}
     assert used - listed == set()
 
 

@@ -8,7 +8,7 @@ from torch import nn
 from mtd.config import apply_overrides, load_config
 from mtd.model import Agent, fused
 from mtd.model.behavior import imagine
-from mtd.model.nets import GRUCell
+from mtd.model.nets import GRUCell, OneHotStates
 from mtd.model.rssm import sample_onehot
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
@@ -113,8 +113,8 @@ def test_imagination_with_and_without_the_rollout_kernels(monkeypatch):
                            torch.Generator().manual_seed(2), torch.bfloat16)
 
     calls = []
-    real = fused.sample_onehot_bf16
-    monkeypatch.setattr("mtd.model.rssm.sample_onehot_bf16",
+    real = fused.sample_index_bf16
+    monkeypatch.setattr("mtd.model.rssm.sample_index_bf16",
                         lambda *a: calls.append(1) or real(*a))
     monkeypatch.setattr(fused, "MIN_ELEMENTS", 0)
     inp_fast, act_fast = run()
@@ -122,6 +122,8 @@ def test_imagination_with_and_without_the_rollout_kernels(monkeypatch):
     monkeypatch.setattr(fused, "_AVAILABLE", False)
     inp_slow, act_slow = run()
     assert len(calls) == 6
+    assert isinstance(inp_fast, OneHotStates) and isinstance(inp_slow, OneHotStates)
+    inp_fast, inp_slow = inp_fast.full(), inp_slow.full()
     assert inp_fast.dtype == inp_slow.dtype == torch.bfloat16
     # The first step matches to bf16 rounding of h, so its samples agree but for a logit
     # within a rounding of a CDF step (1 of these 320 categoricals with this seed, 0 with
@@ -147,6 +149,7 @@ def test_imagination_multiplies_with_packed_weights_under_bf16(monkeypatch):
     from mtd.model import nets
 
     agent, m, N, h, z, task = _rollout_start(3)
+    monkeypatch.setattr(fused, "MIN_ELEMENTS", 0)  # the one-hot states at this size too
     packs = []
     real = nets.PackedLinear.__init__
     monkeypatch.setattr(nets.PackedLinear, "__init__",
@@ -159,12 +162,17 @@ def test_imagination_multiplies_with_packed_weights_under_bf16(monkeypatch):
                            torch.Generator().manual_seed(2), precision.dtype or torch.float32)
 
     inp_p, act_p = run(agent.precision, True)
-    assert packs == [N] * (m.mlp_layers + 2)  # the actor's layers and its output, the GRU
+    # the actor's layers after the first (a OneHotLinear) and its output, the GRU
+    assert packs == [N] * (m.mlp_layers + 1)
     inp_q, act_q = run(agent.precision, False)
-    assert len(packs) == m.mlp_layers + 2
-    torch.testing.assert_close(inp_p.float(), inp_q.float(), atol=2e-2, rtol=2e-2)
+    assert len(packs) == m.mlp_layers + 1
+    torch.testing.assert_close(inp_p.full().float(), inp_q.full().float(), atol=2e-2,
+                               rtol=2e-2)
     assert (act_p == act_q).float().mean().item() > 0.9
     fp32 = Agent(apply_overrides(load_config("test"), ["run.precision=fp32"]), 4, 5,
                  (64, 64, 3), seed=0).precision
     run(fp32, True)
-    assert len(packs) == m.mlp_layers + 2  # no autocast: plain float32 products
+    assert len(packs) == m.mlp_layers + 1  # no autocast: plain float32 products
+    monkeypatch.setenv("MTD_ONEHOT_GATHER", "0")  # the one-hot states as one tensor
+    run(agent.precision, True)
+    assert packs[m.mlp_layers + 1:] == [N] * (m.mlp_layers + 2)  # every actor layer, the GRU

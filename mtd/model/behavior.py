@@ -24,7 +24,8 @@ from torch.profiler import record_function
 
 from mtd.config import Config
 from mtd.model import losses as L
-from mtd.model.nets import MLP, PackedLinear, packable
+from mtd.model import fused
+from mtd.model.nets import MLP, OneHotLinear, OneHotStates, PackedLinear, packable
 from mtd.model.rssm import sample_index, uniform
 from mtd.model.worldmodel import WorldModel
 
@@ -42,10 +43,37 @@ def imagine_step(rssm: nn.Module, policy: nn.Module, x: torch.Tensor, h: torch.T
     return a, h, rssm.sample(rssm.prior_logits(h), u[:, :-1], compact=True)
 
 
+def onehot_index(z: torch.Tensor, classes: int) -> torch.Tensor | None:
+    """The classes (N, stoch) int32 of flat one-hot categoricals z (N, stoch * classes), or
+    None where z is not one-hot (to within 1e-6: a straight-through sample ``(onehot + p) - p``
+    is 1 to within a float32 rounding)."""
+    zc = z.detach().float().unflatten(-1, (-1, classes))
+    index = zc.argmax(-1)
+    onehot = (index[..., None] == torch.arange(classes, device=z.device)).float()
+    if not bool(((zc - onehot).abs() <= 1e-6).all()):
+        return None
+    return index.to(torch.int32)
+
+
+def onehot_applies(wm: WorldModel, actor: nn.Module, h: torch.Tensor, dtype: torch.dtype,
+                   step) -> bool:
+    """Whether :func:`imagine` keeps the states as :class:`OneHotStates`: eager (no compiled
+    ``step``), an MLP actor, a one-hot block per step (starts x stoch x classes) of at least
+    :data:`mtd.model.fused.MIN_ELEMENTS` elements (below that the kernels' launch costs
+    outweigh the products they save: the test preset's update was 3 % slower, the laptop
+    preset's, at the threshold, 1 % faster), and :func:`mtd.model.fused.onehot_fusable` for
+    the compute dtype on ``h``'s device (CPU bf16 or float32 with numba;
+    ``MTD_ONEHOT_GATHER=0`` opts out)."""
+    return (step is None and isinstance(actor, MLP)
+            and h.shape[0] * wm.rssm.zdim >= fused.MIN_ELEMENTS
+            and type(wm.rssm.img_in_stoch) is nn.Linear
+            and fused.onehot_fusable(torch.empty(0, dtype=dtype, device=h.device)))
+
+
 @torch.no_grad()
 def imagine(wm: WorldModel, actor: nn.Module, h: torch.Tensor, z: torch.Tensor,
             task: torch.Tensor, horizon: int, generator: torch.Generator | None,
-            dtype: torch.dtype, step=None) -> tuple[torch.Tensor, torch.Tensor]:
+            dtype: torch.dtype, step=None) -> tuple[torch.Tensor | OneHotStates, torch.Tensor]:
     """Prior rollout of ``horizon`` steps from ``(h, z)`` with actions from the actor.
 
     h (N, deter), z (N, zdim), task (N, K). Returns the states as actor/critic inputs
@@ -54,10 +82,19 @@ def imagine(wm: WorldModel, actor: nn.Module, h: torch.Tensor, z: torch.Tensor,
     taken in state t. The recurrent state itself stays float32 between steps. Written into
     one preallocated buffer: no concatenations, and the heads read it in place. ``step``: a
     compiled :func:`imagine_step` (``run.compile``) for each step, else the plain one.
+
+    Where :func:`onehot_applies` (and z is one-hot) the states come as
+    :class:`OneHotStates` instead (``[h, tau]`` and z's classes; ``.full()`` is the tensor
+    above up to the products' roundings): every product with a one-hot z (the transition's
+    ``W_z z`` and the first layers of the actor, critic and heads, :class:`OneHotLinear`)
+    reads S weight rows instead of multiplying S C columns (docs/model.md, item 28).
     """
     rssm = wm.rssm
     N, D = h.shape
     Z, K = z.shape[1], task.shape[1]
+    index0 = onehot_index(z, rssm.classes) if onehot_applies(wm, actor, h, dtype, step) else None
+    if index0 is not None:
+        return _imagine_onehot(wm, actor, h, index0, task, horizon, generator, dtype)
     inp = torch.empty(horizon + 1, N, D + Z + K, dtype=dtype, device=h.device)
     inp[:, :, D + Z:] = task
     inp[0, :, :D], inp[0, :, D:D + Z] = h, z
@@ -72,6 +109,45 @@ def imagine(wm: WorldModel, actor: nn.Module, h: torch.Tensor, z: torch.Tensor,
         inp[t + 1, :, :D], inp[t + 1, :, D:D + Z] = h, z
         actions.append(a)
     return inp, torch.stack(actions)
+
+
+def _imagine_onehot(wm: WorldModel, actor: MLP, h: torch.Tensor, index0: torch.Tensor,
+                    task: torch.Tensor, horizon: int, generator: torch.Generator | None,
+                    dtype: torch.dtype) -> tuple[OneHotStates, torch.Tensor]:
+    """:func:`imagine` with the states kept as :class:`OneHotStates`: the same noise, the
+    same samples (:meth:`RSSM.sample_indices`), the products with z as weight-row sums."""
+    rssm = wm.rssm
+    N, D = h.shape
+    K, S = task.shape[1], rssm.stoch
+    dense = torch.empty(horizon + 1, N, D + K, dtype=dtype, device=h.device)
+    dense[:, :, D:] = task
+    dense[0, :, :D] = h
+    index = torch.empty(horizon + 1, N, S, dtype=torch.int32, device=h.device)
+    index[0] = index0
+    noise = uniform((horizon, N, S + 1), generator, h.device)
+    states = OneHotStates(dense, index, D, rssm.classes)
+    policy = actor.on_onehot(states[0], rows=N)
+    img_in = OneHotLinear(rssm.img_in_stoch, 0, rssm.zdim, rssm.zdim, dtype)
+    loop = {"gru": PackedLinear(rssm.gru.linear, N)} if packable(dense) else None
+    actions = []
+    for t in range(horizon):
+        u = noise[t]
+        a = sample_index(policy(states[t]), u[:, -1])
+        pre = rssm.action_input(a).to(dtype)
+        pre = pre if img_in.bias is None else pre + img_in.bias
+        h = rssm.transition_from(h, fused.gather_add(pre, index[t], img_in.wz), loop)
+        index[t + 1] = rssm.sample_indices(rssm.prior_logits(h), u[:, :-1])
+        dense[t + 1, :, :D] = h
+        actions.append(a)
+    return states, torch.stack(actions)
+
+
+def _heads(mlp: nn.Module, inp, width: int | None = None) -> torch.Tensor:
+    """``mlp`` on the imagined states ``inp`` (a tensor or :class:`OneHotStates`), reading
+    its first ``width`` columns (None: all)."""
+    if isinstance(inp, OneHotStates):
+        return mlp.on_onehot(inp, width)
+    return mlp(inp) if width is None else mlp.on_prefix(inp, width)
 
 
 def imagine_and_losses(wm: WorldModel, actor: nn.Module, critic: nn.Module,
@@ -91,16 +167,16 @@ def imagine_and_losses(wm: WorldModel, actor: nn.Module, critic: nn.Module,
         inp, actions = imagine(wm, actor, h, z, task, H, generator,
                                precision.dtype or torch.float32, step)
         # the heads on [h, z] read the [h, z, tau] buffer whole (zero weights for tau)
-        reward = wm.reward.on_prefix(inp, F).squeeze(-1).float()
-        cont_prob = torch.sigmoid(wm.cont.on_prefix(inp, F).squeeze(-1).float())
-        value = slow_critic(inp).squeeze(-1).float()
+        reward = _heads(wm.reward, inp, F).squeeze(-1).float()
+        cont_prob = torch.sigmoid(_heads(wm.cont, inp, F).squeeze(-1).float())
+        value = _heads(slow_critic, inp).squeeze(-1).float()
     with record_function("mtd/actor_critic_forward"):
         discount = b.discount * torch.cat([cont[None].float(), cont_prob[1:]], 0)
         target = L.lambda_return(reward[:-1], value[:-1], discount[:-1], value[-1], b.lambda_)
         weight = L.cumulative_weights(discount)  # (H+1, N)
         with precision.autocast():
-            logits = actor(inp[:-2])  # (H-1, N, A)
-            v = critic(inp[:-1]).squeeze(-1)  # (H, N)
+            logits = _heads(actor, inp[:-2])  # (H-1, N, A)
+            v = _heads(critic, inp[:-1]).squeeze(-1)  # (H, N)
     advantage = target[1:] - value[:-2]
     actor_loss, entropy = L.actor_loss(logits, actions[:-1], advantage, weight[:-2],
                                        b.actor_entropy)

@@ -28,9 +28,15 @@ Two more kernels (:mod:`mtd.model.step_kernels`) serve rollouts without autograd
 every step is a few products and many small elementwise passes over (N, 1024)-sized tensors
 (the imagination: N = 755 start states at paper size): :func:`gru_gates` (the GRU's
 LayerNorm, gates and update in one pass: 1.6 ms against 6.1 ms of PyTorch ops per paper-size
-step) and :func:`sample_onehot_bf16` (the prior's one-hot samples, 1.2 ms against 2.7 ms).
+step) and :func:`sample_onehot_bf16` / :func:`sample_index_bf16` (the prior's one-hot samples
+or their classes, 1.2 ms against 2.7 ms).
 They are taken where :func:`rollout_fusable` holds; the training path with autograd and
 float32 runs keep the PyTorch ops.
+
+Linear layers whose input holds the one-hot z (:mod:`mtd.model.onehot_kernels`,
+:class:`mtd.model.nets.OneHotLinear`): :func:`gather_add` adds the weight rows of the
+classes instead of multiplying the one-hot block, :func:`scatter_rows` is its weight
+gradient (docs/model.md, item 28).
 
 Two layout copies (:mod:`mtd.model.layout_kernels`) stand in for strided ``contiguous()``
 copies that PyTorch makes slowly: :func:`transposed` (a weight's transpose, for its packed
@@ -50,7 +56,8 @@ import torch
 from torch import nn
 
 __all__ = ["norm_act", "ln_elu", "fusable", "fused_available", "rollout_fusable", "gru_gates",
-           "sample_onehot_bf16", "transposed", "windows", "overlap_add", "images_fusable",
+           "sample_onehot_bf16", "sample_index_bf16", "onehot_fusable", "gather_add",
+           "scatter_rows", "transposed", "windows", "overlap_add", "images_fusable",
            "preprocess_bf16", "image_nll", "MIN_ELEMENTS"]
 
 MIN_ELEMENTS = 1 << 16  # smaller tensors take the float32 LayerNorm (launch costs dominate)
@@ -70,10 +77,12 @@ def _kernels() -> SimpleNamespace:
         from mtd.model import kernel_cache
 
         kernel_cache.ensure()
-        from mtd.model import image_kernels, layout_kernels, ln_elu_kernels, step_kernels
+        from mtd.model import (image_kernels, layout_kernels, ln_elu_kernels, onehot_kernels,
+                               step_kernels)
 
         _KERNELS = SimpleNamespace(numba=numba, ln_elu=ln_elu_kernels, step=step_kernels,
-                                   layout=layout_kernels, image=image_kernels)
+                                   layout=layout_kernels, image=image_kernels,
+                                   onehot=onehot_kernels)
     return _KERNELS
 
 
@@ -105,10 +114,10 @@ def _bits(t: torch.Tensor) -> np.ndarray:
     return _raw(t).reshape(-1, t.shape[-1])
 
 
-def _run(kernel, *args) -> None:
+def _run(kernel, *args):
     with _LOCK:
         match_threads()
-        kernel(*args)
+        return kernel(*args)
 
 
 def match_threads() -> None:
@@ -247,20 +256,82 @@ def gru_gates(parts: torch.Tensor, norm: nn.LayerNorm, update_bias: float,
 
 def sample_onehot_bf16(logits: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     """One-hot samples of categorical bf16 ``logits`` (N, S, C) at the uniforms ``u`` (N, S),
-    flattened to (N, S * C) bf16: the inverse-CDF sampling of
-    :func:`mtd.model.rssm.sample_index` (float32 softmax, index ``#{cdf < u}``) in one pass,
-    without the float32 copy of the logits, the int64 indices and the one-hot's casts. The
-    CDF is summed in float32 as there, though not in the same order of roundings, so a
-    uniform within a float32 rounding of a CDF step may pick the neighbouring class. No
+    flattened to (N, S * C) bf16; see :func:`sample_index_bf16`."""
+    return _sample_bf16(logits, u, onehot=True)[1]
+
+
+def sample_index_bf16(logits: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """One-hot samples of categorical bf16 ``logits`` (N, S, C) at the uniforms ``u`` (N, S),
+    as int32 indices (N, S): the inverse-CDF sampling of :func:`mtd.model.rssm.sample_index`
+    (float32 softmax, index ``#{cdf < u}``) in one pass, without the float32 copy of the
+    logits. The CDF is summed in float32 as there, though not in the same order of roundings,
+    so a uniform within a float32 rounding of a CDF step may pick the neighbouring class. No
     autograd (see :func:`rollout_fusable`)."""
+    return _sample_bf16(logits, u, onehot=False)[0]
+
+
+def _sample_bf16(logits: torch.Tensor, u: torch.Tensor, onehot: bool):
     if not _rollout_input(logits) or logits.dim() != 3 or tuple(u.shape) != logits.shape[:2]:
-        raise ValueError(f"sample_onehot_bf16 needs contiguous bf16 CPU logits (N, S, C) "
-                         f"without autograd and uniforms (N, S); got {logits.dtype} "
+        raise ValueError(f"sampling needs contiguous bf16 CPU logits (N, S, C) without "
+                         f"autograd and uniforms (N, S); got {logits.dtype} "
                          f"{tuple(logits.shape)}, u {tuple(u.shape)}")
     n, s, c = logits.shape
-    out = torch.empty(n, s * c, dtype=torch.bfloat16)
-    _run(_kernels().step.sample_onehot_bf16, _bits(logits).reshape(n, s, c),
-         u.float().contiguous().numpy(), _bits(out))
+    index = torch.empty(n, s, dtype=torch.int32)
+    out = torch.empty(n if onehot else 0, s * c, dtype=torch.bfloat16)
+    _run(_kernels().step.sample_bf16, _bits(logits).reshape(n, s, c),
+         u.float().contiguous().numpy(), index.numpy(), _raw(out))
+    return index, out
+
+
+# -- linear layers on one-hot inputs -----------------------------------------------------------
+
+def onehot_fusable(x: torch.Tensor) -> bool:
+    """Whether :func:`gather_add` and :func:`scatter_rows` take ``x``'s dtype and device (CPU
+    bf16 or float32, numba present, ``MTD_ONEHOT_GATHER`` not 0, outside ``torch.compile``)."""
+    return (x.device.type == "cpu" and x.dtype in (torch.bfloat16, torch.float32)
+            and numba_available() and not torch.compiler.is_compiling()
+            and os.environ.get("MTD_ONEHOT_GATHER", "1").strip().lower()
+            not in ("0", "false", "no"))
+
+
+def _onehot_args(x: torch.Tensor, index: torch.Tensor, rows: int, what: str):
+    """Checks and the raw arrays of :func:`gather_add` / :func:`scatter_rows`."""
+    if (not onehot_fusable(x) or x.dim() != 2 or not x.is_contiguous() or index.dim() != 2
+            or index.dtype != torch.int32 or index.shape[0] != x.shape[0]
+            or rows % max(1, index.shape[1]) or not index.is_contiguous()):
+        raise ValueError(f"{what} needs a contiguous (R, O) bf16/float32 CPU tensor, int32 "
+                         f"indices (R, S) and S C weight rows; got {x.dtype} "
+                         f"{tuple(x.shape)}, indices {index.dtype} {tuple(index.shape)}, "
+                         f"{rows} rows")
+    classes = rows // max(1, index.shape[1])
+    if _run(_kernels().onehot.outside, index.numpy(), classes):
+        raise ValueError(f"{what}: indices must lie in [0, {classes}), got "
+                         f"[{int(index.min())}, {int(index.max())}]")
+    raw = _raw(x)
+    return raw.view(np.uint32) if x.dtype == torch.float32 else raw
+
+
+def gather_add(out: torch.Tensor, index: torch.Tensor, wz: torch.Tensor) -> torch.Tensor:
+    """``out[r] += sum_s wz[s C + index[r, s]]`` in place and returned: out (R, O) contiguous
+    bf16 or float32, index (R, S) int32 classes in [0, C), wz (S C, O) float32 (the one-hot
+    block's weight columns, transposed). Equal to adding ``onehot(index) @ wz`` (S C
+    multiply-adds per output for S reads), summed in float32 with one rounding. No autograd."""
+    if wz.dim() != 2 or wz.dtype != torch.float32 or wz.shape[1] != out.shape[-1]:
+        raise ValueError(f"gather_add needs float32 weight rows (S C, {out.shape[-1]}), got "
+                         f"{wz.dtype} {tuple(wz.shape)}")
+    raw = _onehot_args(out, index, wz.shape[0], "gather_add")
+    _run(_kernels().onehot.gather_add, raw, index.numpy(), wz.contiguous().numpy())
+    return out
+
+
+def scatter_rows(g: torch.Tensor, index: torch.Tensor, rows: int) -> torch.Tensor:
+    """The weight gradient of :func:`gather_add`'s rows: (rows, O) float32 with row ``s C + k``
+    the sum of ``g[r]`` over the rows r whose categorical s is k (``onehot(index)^T @ g``).
+    g (R, O) contiguous bf16 or float32, index (R, S) int32, ``rows`` = S C. Rows added in
+    order, so the same bits at any thread count."""
+    raw = _onehot_args(g, index, rows, "scatter_rows")
+    out = torch.empty(rows, g.shape[1])
+    _run(_kernels().onehot.scatter_rows, raw, index.numpy(), out.numpy())
     return out
 
 

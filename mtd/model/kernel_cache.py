@@ -46,8 +46,8 @@ from pathlib import Path
 __all__ = ["SIGNATURES", "ensure", "missing", "compile_all", "dispatchers", "kernels", "groups"]
 
 # Argument types per kernel, one string per signature: ``<k><n>`` a C-contiguous writable
-# array of n dimensions of kind k (h uint16 = bf16 bits, f float32, b uint8, w uint32), ``i``
-# int64, ``s`` a float32 scalar, ``t`` bool.
+# array of n dimensions of kind k (h uint16 = bf16 bits, f float32, b uint8, w uint32,
+# n int32), ``i`` int64, ``s`` a float32 scalar, ``t`` bool.
 SIGNATURES: dict[str, dict[str, tuple[str, ...]]] = {
     "image_kernels": {
         "nll_bf16": ("h2 b2 f1",),
@@ -83,9 +83,14 @@ SIGNATURES: dict[str, dict[str, tuple[str, ...]]] = {
         "transition_in": ("f2 f3 i f1 f1 s f3 f2 f2 f3 f2 f2",
                           "h2 f3 i f1 f1 s f3 f2 f2 f3 f2 h2"),
     },
+    "onehot_kernels": {
+        "gather_add": ("h2 n2 f2", "w2 n2 f2"),
+        "outside": ("n2 i",),
+        "scatter_rows": ("h2 n2 f2", "w2 n2 f2"),
+    },
     "step_kernels": {
         "gru_gates": ("h2 f1 f1 s s f2 f2",),
-        "sample_onehot_bf16": ("h3 f2 h2",),
+        "sample_bf16": ("h3 f2 n2 h2",),
     },
 }
 
@@ -99,7 +104,8 @@ def parse(sig: str) -> tuple:
     """One :data:`SIGNATURES` string -> a tuple of numba types."""
     from numba import types
 
-    kinds = {"h": types.uint16, "f": types.float32, "b": types.uint8, "w": types.uint32}
+    kinds = {"h": types.uint16, "f": types.float32, "b": types.uint8, "w": types.uint32,
+             "n": types.int32}
     scalars = {"i": types.int64, "s": types.float32, "t": types.boolean}
     out = []
     for tok in sig.split():

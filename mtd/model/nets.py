@@ -28,7 +28,7 @@ from mtd.model import fused
 from mtd.model.fused import gru_gates, norm_act, rollout_fusable
 
 __all__ = ["MLP", "Encoder", "Decoder", "GRUCell", "ChannelNorm", "DeferredLinear", "Linear",
-           "PackedLinear", "packable", "activation", "conv_sizes", "decoder_size", "init_weights",
+           "PackedLinear", "packable", "OneHotStates", "OneHotLinear", "activation", "conv_sizes", "decoder_size", "init_weights",
            "LN_EPS"]
 
 LN_EPS = 1e-3  # Keras LayerNormalization's default epsilon (DreamerV2)
@@ -173,6 +173,123 @@ class MLP(nn.Module):
         if not len(self.body):
             return y
         return self.out(run_layers(self.body[1:], y))
+
+
+    def on_onehot(self, x: "OneHotStates", width: int | None = None, rows: int | None = None):
+        """``self(x.full()[..., :width])`` (``width`` None: the whole input) without forming the
+        one-hot block: the first layer is a :class:`OneHotLinear` (a product over the dense
+        columns and S weight-row reads per categorical). ``rows``: a rollout without autograd
+        on inputs of that many rows, the later layers packed as in :meth:`packed`; the
+        function for it is returned (call it with the states), else the output."""
+        first = self.body[0] if len(self.body) else self.out
+        head = OneHotLinear(first, x.at, x.zdim, x.width, x.dense.dtype)
+        if rows is not None and packable(x.dense):
+            body = [PackedLinear(m, rows) if isinstance(m, nn.Linear) else m
+                    for m in self.body[1:]]
+            out = PackedLinear(self.out, rows) if len(self.body) else None
+        else:
+            body, out = list(self.body[1:]), self.out if len(self.body) else None
+
+        def apply(states: "OneHotStates") -> torch.Tensor:
+            y = head(states)
+            return y if out is None else out(run_layers(body, y))
+        return apply if rows is not None else apply(x)
+
+
+class OneHotStates:
+    """Inputs ``x = [dense[..., :at], onehot(index), dense[..., at:]]`` of width
+    ``dense.shape[-1] + stoch * classes`` with the one-hot block stored as its indices:
+    dense (..., Dd) (e.g. ``[h, tau]``), index (..., stoch) int32 classes in [0, classes).
+    The imagination's states ``[h, z, tau]`` (z: ``stoch`` one-hot categoricals), which the
+    actor, critic and heads read through :meth:`MLP.on_onehot`. ``states[a:b]`` slices the
+    leading dimension."""
+
+    def __init__(self, dense: torch.Tensor, index: torch.Tensor, at: int, classes: int):
+        if (index.shape[:-1] != dense.shape[:-1] or index.dtype != torch.int32
+                or not 0 <= at <= dense.shape[-1]):
+            raise ValueError(f"OneHotStates: dense {tuple(dense.shape)}, int32 index "
+                             f"{tuple(index.shape)} {index.dtype} with one leading shape and "
+                             f"0 <= at ({at}) <= {dense.shape[-1]} expected")
+        self.dense, self.index, self.at, self.classes = dense, index, at, classes
+        self.zdim = index.shape[-1] * classes
+        self.width = dense.shape[-1] + self.zdim
+
+    def __getitem__(self, key) -> "OneHotStates":
+        return OneHotStates(self.dense[key], self.index[key], self.at, self.classes)
+
+    @property
+    def shape(self) -> torch.Size:
+        return torch.Size((*self.dense.shape[:-1], self.width))
+
+    def full(self) -> torch.Tensor:
+        """The input as one tensor, in the dense part's dtype."""
+        onehot = (self.index[..., None].long() == torch.arange(self.classes)).flatten(-2)
+        return torch.cat([self.dense[..., :self.at], onehot.to(self.dense.dtype),
+                          self.dense[..., self.at:]], -1)
+
+
+class OneHotLinear:
+    """``layer(x[..., :layer.in_features])`` for :class:`OneHotStates` x of the given layout
+    (one-hot block of ``zdim`` columns at ``at``, ``width`` columns in all): one product of
+    the dense columns with the weight's other columns (zero columns for dense inputs past
+    ``in_features``) plus, per categorical, one row of the one-hot block's transposed weight
+    (:func:`mtd.model.fused.gather_add`), in ``dtype`` (the compute dtype: the weights are
+    rounded to it as autocast would; sums in float32). With autograd on for the weight, the
+    gradient of the dense columns is one product and that of the one-hot block a sum of
+    output-gradient rows (:func:`mtd.model.fused.scatter_rows`); the input gets no gradient
+    (the imagination's states are constants). Weights are prepared once per object."""
+
+    def __init__(self, layer: nn.Linear, at: int, zdim: int, width: int, dtype: torch.dtype):
+        n_in = layer.in_features
+        if not at + zdim <= n_in <= width:
+            raise ValueError(f"OneHotLinear: a layer of {n_in} inputs cannot read {width} "
+                             f"columns with the one-hot block at [{at}, {at + zdim})")
+        self.layer, self.at, self.zdim, self.width, self.dtype = layer, at, zdim, width, dtype
+        w = layer.weight.detach()
+        self.w_dense = torch.cat([w[:, :at], w[:, at + zdim:],
+                                  w.new_zeros(w.shape[0], width - n_in)], 1).to(dtype)
+        self.wz = w[:, at:at + zdim].to(dtype).float().t().contiguous()
+        self.bias = None if layer.bias is None else layer.bias.detach().to(dtype)
+
+    def __call__(self, x: OneHotStates) -> torch.Tensor:
+        lead = x.dense.shape[:-1]
+        dense = x.dense.reshape(-1, x.dense.shape[-1]).to(self.dtype)
+        index = x.index.reshape(-1, x.index.shape[-1]).contiguous()
+        lay = self.layer
+        if torch.is_grad_enabled() and lay.weight.requires_grad:
+            y = _OneHotLinearFn.apply(dense, index, lay.weight, lay.bias, self)
+        else:
+            y = self.forward(dense, index)
+        return y.view(*lead, y.shape[-1])
+
+    def forward(self, dense: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        with torch.autocast(dense.device.type, enabled=False):
+            y = F.linear(dense, self.w_dense, self.bias)
+        return fused.gather_add(y.contiguous(), index, self.wz)
+
+
+class _OneHotLinearFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, dense, index, weight, bias, lin: OneHotLinear):
+        ctx.save_for_backward(dense, index)
+        ctx.lin, ctx.has_bias = lin, bias is not None
+        return lin.forward(dense, index)
+
+    @staticmethod
+    def backward(ctx, g):
+        dense, index = ctx.saved_tensors
+        lin: OneHotLinear = ctx.lin
+        g = g.to(dense.dtype).contiguous()
+        gw = gb = None
+        if ctx.needs_input_grad[2]:
+            gt = fused.transposed(g) if g.dtype == torch.bfloat16 else g.t()
+            gd = (gt @ dense).float()  # (O, Dd)
+            gz = fused.scatter_rows(g, index, lin.zdim).t()  # (O, zdim)
+            rest = lin.layer.in_features - lin.at - lin.zdim
+            gw = torch.cat([gd[:, :lin.at], gz, gd[:, lin.at:lin.at + rest]], 1)
+        if ctx.has_bias and ctx.needs_input_grad[3]:
+            gb = g.float().sum(0)
+        return None, None, gw, gb, None
 
 
 class ChannelNorm(nn.Module):

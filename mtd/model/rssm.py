@@ -24,7 +24,8 @@ import torch
 from torch import nn
 
 from mtd.model import observe_loop
-from mtd.model.fused import norm_act, rollout_fusable, sample_onehot_bf16
+from mtd.model.fused import (norm_act, rollout_fusable, sample_index_bf16,
+                             sample_onehot_bf16)
 from mtd.model.nets import DeferredLinear, GRUCell, Linear, activation, norm_layer
 
 __all__ = ["RSSM", "uniform", "sample_index", "sample_onehot"]
@@ -123,9 +124,15 @@ class RSSM(nn.Module):
         """``h_t = GRU(act(LN(W_z z + a_in)), h_{t-1})``: (N, deter). ``loop``: the
         :class:`DeferredLinear` replacements of :meth:`loop_linears`."""
         loop = loop or {}
-        x = norm_act(self.img_in_norm, self.act,
-                     loop.get("img_in_stoch", self.img_in_stoch)(z) + a_in)
-        return self.gru(x, h, loop.get("gru"))
+        return self.transition_from(h, loop.get("img_in_stoch", self.img_in_stoch)(z) + a_in,
+                                    loop)
+
+    def transition_from(self, h: torch.Tensor, pre: torch.Tensor,
+                        loop: dict | None = None) -> torch.Tensor:
+        """:meth:`transition` from the transition input's pre-activation ``pre`` =
+        ``W_z z + a_in`` (N, hidden), however it was computed."""
+        x = norm_act(self.img_in_norm, self.act, pre)
+        return self.gru(x, h, (loop or {}).get("gru"))
 
     def loop_linears(self, dtype: torch.dtype) -> dict[str, DeferredLinear]:
         """Deferred-gradient versions of the linear layers used inside the observe loop."""
@@ -161,6 +168,14 @@ class RSSM(nn.Module):
                 and rollout_fusable(logits)):
             return sample_onehot_bf16(logits, noise)
         return sample_onehot(logits, noise, straight_through).flatten(-2)
+
+    def sample_indices(self, logits: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """The classes that :meth:`sample` one-hot encodes, (N, stoch) int32, for a rollout
+        without autograd (the same samples: :func:`mtd.model.fused.sample_index_bf16` where
+        :meth:`sample` takes its kernel, else :func:`sample_index`)."""
+        if rollout_fusable(logits):
+            return sample_index_bf16(logits, noise)
+        return sample_index(logits, noise).to(torch.int32)
 
     # -- sequences -----------------------------------------------------------------------------
 

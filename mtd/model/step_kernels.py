@@ -1,6 +1,6 @@
 """numba kernels of :mod:`mtd.model.fused` for the steps of a rollout without autograd (the
 imagination, acting): DreamerV2's GRU gates after the recurrent product, and inverse-CDF
-sampling of one-hot categoricals.
+sampling of categoricals (their indices, and the one-hots where asked).
 
 Inputs are the raw bits of bf16 tensors (uint16, C-contiguous rows); all arithmetic is
 float32. ``exp`` comes from :func:`mtd.model.ln_elu_kernels.exp_parts` (one range reduction,
@@ -66,11 +66,12 @@ def gru_gates(parts, gamma, beta, eps, update_bias, h, out):
 
 
 @njit(parallel=True, fastmath=FAST, cache=True, nogil=True)
-def sample_onehot_bf16(logits, u, out):
-    """One-hot samples by inverting the categorical CDF: logits (N, S, C) bf16 bits, u (N, S)
-    float32 uniforms, out (N, S * C) bf16 bits (1.0 at index #{c: cdf_c < u}, clamped to
-    C - 1; cdf the running sum of softmax(logits) in float32). Each pass (load, maxima,
-    exponentials, sums and search) runs over all S categoricals of a row before the next:
+def sample_bf16(logits, u, index, out):
+    """Samples by inverting the categorical CDF: logits (N, S, C) bf16 bits, u (N, S) float32
+    uniforms; index (N, S) int32 gets #{c: cdf_c < u}, clamped to C - 1 (cdf the running sum
+    of softmax(logits) in float32), and out (N, S * C) bf16 bits the one-hot of it (1.0 at
+    the index) unless out has no rows (then only the indices are written). Each pass (load,
+    maxima, exponentials, sums and search) runs over all S categoricals of a row before the next:
     at the paper's 32 x 32, 0.72-1.02 against 1.4-1.6 ms for 755 rows one categorical at a
     time (docs/model.md, item 26), bit-identical."""
     rows, S, C = logits.shape
@@ -103,5 +104,7 @@ def sample_onehot_bf16(logits, u, out):
                     run += xf[k * C + c]
                     idx += 1 if run < thresh else 0
                 idx = min(idx, C - 1)
-                for c in range(C):
-                    out[r, k * C + c] = one if c == idx else np.uint16(0)
+                index[r, k] = idx
+                if out.shape[0] > 0:
+                    for c in range(C):
+                        out[r, k * C + c] = one if c == idx else np.uint16(0)

@@ -356,7 +356,8 @@ def test_patch_conv_equals_conv2d(monkeypatch):
 @pytest.mark.parametrize("channels_last", [False, True])
 @pytest.mark.parametrize("size,kernel,stride,out", [
     (7, 4, 2, 5), (5, 5, 2, 5), (4, (4, 3), (2, 1), 5),
-    (7, 6, 2, 3), (6, (4, 3), (2, 1), 2), (7, 5, 2, 3)])  # few channels: sub-pixel forward
+    (7, 6, 2, 3), (6, (4, 3), (2, 1), 2), (7, (4, 6), (2, 3), 1),
+    (7, 5, 2, 3)])  # few channels: sub-pixel forward where the kernel is a stride multiple
 def test_conv_transpose_gradients_equal_the_stock_module(channels_last, size, kernel, stride,
                                                          out, monkeypatch):
     from mtd.model import nets

@@ -41,11 +41,12 @@ def test_gather_add_and_scatter_rows_equal_products_with_the_one_hot(dtype):
     rows = fused.scatter_rows(grad, index, S * C)
     assert rows.dtype == torch.float32 and rows.shape == (S * C, O)
     torch.testing.assert_close(rows, onehot.t() @ grad.float(), atol=1e-4, rtol=1e-5)
-    # rows added in order: the same bits at one and two threads
+    # the same bits at one and two threads (rows added in order; one row per work item)
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
         assert torch.equal(fused.scatter_rows(grad, index, S * C), rows)
+        assert torch.equal(fused.gather_add(base.clone(), index, wz), got)
     finally:
         torch.set_num_threads(threads)
 
@@ -99,6 +100,65 @@ def test_mlp_on_one_hot_states_equals_the_mlp_on_the_tensor(layers, prefix):
     with torch.no_grad():  # a rollout's function, without autograd
         step = mlp.on_onehot(states[0], width, rows=6)
         torch.testing.assert_close(step(states[1]), want[1].detach(), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("at,n_in,bias", [
+    (0, S * C + 6, True),  # the block first, the layer reads dense columns after it
+    (D, D + S * C + 2, False),  # a prefix into the columns after the block, no bias
+])
+def test_one_hot_linear_layouts_equal_nn_linear_with_gradients(at, n_in, bias):
+    torch.manual_seed(1)
+    dense = torch.randn(9, D + K)
+    index = torch.randint(0, C, (9, S), dtype=torch.int32)
+    states = OneHotStates(dense, index, at, C)
+    lin = nn.Linear(n_in, 6, bias=bias)
+    want = lin(states.full()[:, :n_in])
+    g = torch.randn_like(want)
+    want.backward(g)
+    want_grads = [p.grad.clone() for p in lin.parameters()]
+    lin.zero_grad()
+    got = OneHotLinear(lin, at, S * C, states.width, torch.float32)(states)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    got.backward(g)
+    for p, w in zip(lin.parameters(), want_grads):
+        torch.testing.assert_close(p.grad, w, atol=1e-5, rtol=1e-5)
+    if bias:  # a frozen weight: the bias still gets its gradient
+        lin.weight.requires_grad_(False)
+        lin.weight.grad = None
+        lin.bias.grad = None
+        OneHotLinear(lin, at, S * C, states.width, torch.float32)(states).backward(g)
+        assert lin.weight.grad is None
+        torch.testing.assert_close(lin.bias.grad, want_grads[1], atol=1e-5, rtol=1e-5)
+
+
+def test_one_hot_layers_refuse_an_input_gradient_and_a_width_mismatch():
+    mlp = MLP(D + S * C + K, 3, 1, 8)
+    states = _states()
+    grad_states = OneHotStates(states.dense.requires_grad_(), states.index, D, C)
+    with pytest.raises(ValueError, match="no gradient; detach the states"):
+        mlp.on_onehot(grad_states)
+    with pytest.raises(ValueError, match=r"reads 27 inputs, not 20 of the states' 27"):
+        mlp.on_onehot(_states(), 20)
+
+
+def test_networks_other_than_a_plain_mlp_keep_the_tensor(monkeypatch):
+    """A subclass may override forward: the rollout keeps the tensor for such an actor, and
+    the heads on one-hot states give any other network the one-hot tensor."""
+    from mtd.model import behavior
+
+    class Doubled(MLP):
+        def forward(self, x):
+            return 2 * super().forward(x)
+
+    monkeypatch.setattr(fused, "MIN_ELEMENTS", 0)
+    agent, h, z, task = _start("fp32")
+    actor = Doubled(agent.actor.body[0].in_features, 5, 1, 8)
+    assert not behavior.onehot_applies(agent.wm, actor, h, torch.float32, None)
+    assert behavior.onehot_applies(agent.wm, agent.actor, h, torch.float32, None)
+    states = _states()
+    net = Doubled(D + S * C + K, 5, 1, 8)
+    with torch.no_grad():
+        torch.testing.assert_close(behavior._heads(net, states), net(states.full()))
 
 
 def test_one_hot_states_slice_and_refuse_a_bad_layout():

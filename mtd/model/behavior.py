@@ -64,7 +64,7 @@ def onehot_applies(wm: WorldModel, actor: nn.Module, h: torch.Tensor, dtype: tor
     preset's, at the threshold, 1 % faster), and :func:`mtd.model.fused.onehot_fusable` for
     the compute dtype on ``h``'s device (CPU bf16 or float32 with numba;
     ``MTD_ONEHOT_GATHER=0`` opts out)."""
-    return (step is None and isinstance(actor, MLP)
+    return (step is None and type(actor) is MLP
             and h.shape[0] * wm.rssm.zdim >= fused.MIN_ELEMENTS
             and type(wm.rssm.img_in_stoch) is nn.Linear
             and fused.onehot_fusable(torch.empty(0, dtype=dtype, device=h.device)))
@@ -114,8 +114,10 @@ def imagine(wm: WorldModel, actor: nn.Module, h: torch.Tensor, z: torch.Tensor,
 def _imagine_onehot(wm: WorldModel, actor: MLP, h: torch.Tensor, index0: torch.Tensor,
                     task: torch.Tensor, horizon: int, generator: torch.Generator | None,
                     dtype: torch.dtype) -> tuple[OneHotStates, torch.Tensor]:
-    """:func:`imagine` with the states kept as :class:`OneHotStates`: the same noise, the
-    same samples (:meth:`RSSM.sample_indices`), the products with z as weight-row sums."""
+    """:func:`imagine` with the states kept as :class:`OneHotStates`: the same noise and
+    sampler (:meth:`RSSM.sample_indices`), the products with z as weight-row sums. In float32
+    the samples are the tensor rollout's; in bf16 they follow other roundings of h, so a few
+    differ (docs/model.md, item 28)."""
     rssm = wm.rssm
     N, D = h.shape
     K, S = task.shape[1], rssm.stoch
@@ -144,9 +146,12 @@ def _imagine_onehot(wm: WorldModel, actor: MLP, h: torch.Tensor, index0: torch.T
 
 def _heads(mlp: nn.Module, inp, width: int | None = None) -> torch.Tensor:
     """``mlp`` on the imagined states ``inp`` (a tensor or :class:`OneHotStates`), reading
-    its first ``width`` columns (None: all)."""
+    its first ``width`` columns (None: all). A network that is not a plain :class:`MLP` gets
+    the one-hot tensor."""
     if isinstance(inp, OneHotStates):
-        return mlp.on_onehot(inp, width)
+        if type(mlp) is MLP:
+            return mlp.on_onehot(inp, width)
+        inp = inp.full()
     return mlp(inp) if width is None else mlp.on_prefix(inp, width)
 
 

@@ -28,8 +28,8 @@ from mtd.model import fused
 from mtd.model.fused import gru_gates, norm_act, rollout_fusable
 
 __all__ = ["MLP", "Encoder", "Decoder", "GRUCell", "ChannelNorm", "DeferredLinear", "Linear",
-           "PackedLinear", "packable", "OneHotStates", "OneHotLinear", "activation", "conv_sizes", "decoder_size", "init_weights",
-           "LN_EPS"]
+           "PackedLinear", "packable", "OneHotStates", "OneHotLinear", "activation",
+           "conv_sizes", "decoder_size", "init_weights", "LN_EPS"]
 
 LN_EPS = 1e-3  # Keras LayerNormalization's default epsilon (DreamerV2)
 
@@ -174,14 +174,17 @@ class MLP(nn.Module):
             return y
         return self.out(run_layers(self.body[1:], y))
 
-
     def on_onehot(self, x: "OneHotStates", width: int | None = None, rows: int | None = None):
-        """``self(x.full()[..., :width])`` (``width`` None: the whole input) without forming the
-        one-hot block: the first layer is a :class:`OneHotLinear` (a product over the dense
-        columns and S weight-row reads per categorical). ``rows``: a rollout without autograd
-        on inputs of that many rows, the later layers packed as in :meth:`packed`; the
-        function for it is returned (call it with the states), else the output."""
+        """``self(x.full()[..., :width])`` (``width`` None: the whole input; either way the
+        MLP's input size) without forming the one-hot block: the first layer is a
+        :class:`OneHotLinear` (a product over the dense columns and S weight-row reads per
+        categorical). ``rows``: a rollout without autograd on inputs of that many rows, the
+        later layers packed as in :meth:`packed`; the function for it is returned (call it
+        with the states), else the output. The states get no gradient."""
         first = self.body[0] if len(self.body) else self.out
+        if first.in_features != (x.width if width is None else width):
+            raise ValueError(f"on_onehot: the MLP reads {first.in_features} inputs, not "
+                             f"{x.width if width is None else width} of the states' {x.width}")
         head = OneHotLinear(first, x.at, x.zdim, x.width, x.dense.dtype)
         if rows is not None and packable(x.dense):
             body = [PackedLinear(m, rows) if isinstance(m, nn.Linear) else m
@@ -223,7 +226,8 @@ class OneHotStates:
 
     def full(self) -> torch.Tensor:
         """The input as one tensor, in the dense part's dtype."""
-        onehot = (self.index[..., None].long() == torch.arange(self.classes)).flatten(-2)
+        classes = torch.arange(self.classes, device=self.index.device)
+        onehot = (self.index[..., None].long() == classes).flatten(-2)
         return torch.cat([self.dense[..., :self.at], onehot.to(self.dense.dtype),
                           self.dense[..., self.at:]], -1)
 
@@ -237,7 +241,9 @@ class OneHotLinear:
     rounded to it as autocast would; sums in float32). With autograd on for the weight, the
     gradient of the dense columns is one product and that of the one-hot block a sum of
     output-gradient rows (:func:`mtd.model.fused.scatter_rows`); the input gets no gradient
-    (the imagination's states are constants). Weights are prepared once per object."""
+    (the imagination's states are constants; a dense input that requires one is refused).
+    Dense columns past ``in_features`` meet zero weights, so they must be finite (as for
+    :meth:`MLP.on_prefix`). Weights are prepared once per object."""
 
     def __init__(self, layer: nn.Linear, at: int, zdim: int, width: int, dtype: torch.dtype):
         n_in = layer.in_features
@@ -256,7 +262,10 @@ class OneHotLinear:
         dense = x.dense.reshape(-1, x.dense.shape[-1]).to(self.dtype)
         index = x.index.reshape(-1, x.index.shape[-1]).contiguous()
         lay = self.layer
-        if torch.is_grad_enabled() and lay.weight.requires_grad:
+        if torch.is_grad_enabled() and dense.requires_grad:
+            raise ValueError("OneHotLinear gives its input no gradient; detach the states")
+        if torch.is_grad_enabled() and (lay.weight.requires_grad or (
+                lay.bias is not None and lay.bias.requires_grad)):
             y = _OneHotLinearFn.apply(dense, index, lay.weight, lay.bias, self)
         else:
             y = self.forward(dense, index)

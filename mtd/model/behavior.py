@@ -58,12 +58,12 @@ def onehot_index(z: torch.Tensor, classes: int) -> torch.Tensor | None:
 def onehot_applies(wm: WorldModel, actor: nn.Module, h: torch.Tensor, dtype: torch.dtype,
                    step) -> bool:
     """Whether :func:`imagine` keeps the states as :class:`OneHotStates`: eager (no compiled
-    ``step``), an MLP actor, a one-hot block per step (starts x stoch x classes) of at least
-    :data:`mtd.model.fused.MIN_ELEMENTS` elements (below that the kernels' launch costs
-    outweigh the products they save: the test preset's update was 3 % slower, the laptop
-    preset's, at the threshold, 1 % faster), and :func:`mtd.model.fused.onehot_fusable` for
-    the compute dtype on ``h``'s device (CPU bf16 or float32 with numba;
-    ``MTD_ONEHOT_GATHER=0`` opts out)."""
+    ``step``), a plain :class:`MLP` actor (not a subclass), a one-hot block per step
+    (starts x stoch x classes) of at least :data:`mtd.model.fused.MIN_ELEMENTS` elements
+    (below that the kernels' launch costs outweigh the products they save: the test preset's
+    update was 3 % slower, the laptop preset's, at the threshold, 1 % faster), and
+    :func:`mtd.model.fused.onehot_fusable` for the compute dtype on ``h``'s device (CPU bf16
+    or float32 with numba; ``MTD_ONEHOT_GATHER=0`` opts out)."""
     return (step is None and type(actor) is MLP
             and h.shape[0] * wm.rssm.zdim >= fused.MIN_ELEMENTS
             and type(wm.rssm.img_in_stoch) is nn.Linear

@@ -158,9 +158,15 @@ class MLP(nn.Module):
     def packed(self, rows: int):
         """``self`` as a function for a rollout of ``rows``-row inputs without autograd, every
         linear layer a :class:`PackedLinear` (where :func:`packable` holds)."""
-        body = [PackedLinear(m, rows) if isinstance(m, nn.Linear) else m for m in self.body]
-        out = PackedLinear(self.out, rows)
+        body, out = self._packed_layers(rows, 0)
         return lambda x: out(run_layers(body, x))
+
+    def _packed_layers(self, rows: int, start: int):
+        """``body[start:]`` with every linear layer a :class:`PackedLinear`, and the output
+        layer packed."""
+        body = [PackedLinear(m, rows) if isinstance(m, nn.Linear) else m
+                for m in self.body[start:]]
+        return body, PackedLinear(self.out, rows)
 
     def on_prefix(self, x: torch.Tensor, width: int) -> torch.Tensor:
         """``self(x[..., :width])`` without the strided slice: the first layer's weight is
@@ -186,12 +192,12 @@ class MLP(nn.Module):
             raise ValueError(f"on_onehot: the MLP reads {first.in_features} inputs, not "
                              f"{x.width if width is None else width} of the states' {x.width}")
         head = OneHotLinear(first, x.at, x.zdim, x.width, x.dense.dtype)
-        if rows is not None and packable(x.dense):
-            body = [PackedLinear(m, rows) if isinstance(m, nn.Linear) else m
-                    for m in self.body[1:]]
-            out = PackedLinear(self.out, rows) if len(self.body) else None
+        if not len(self.body):  # the output layer is the first
+            body, out = [], None
+        elif rows is not None and packable(x.dense):
+            body, out = self._packed_layers(rows, 1)
         else:
-            body, out = list(self.body[1:]), self.out if len(self.body) else None
+            body, out = list(self.body[1:]), self.out
 
         def apply(states: "OneHotStates") -> torch.Tensor:
             y = head(states)

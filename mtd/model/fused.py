@@ -261,12 +261,12 @@ def sample_onehot_bf16(logits: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
 
 
 def sample_index_bf16(logits: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """One-hot samples of categorical bf16 ``logits`` (N, S, C) at the uniforms ``u`` (N, S),
-    as int32 indices (N, S): the inverse-CDF sampling of :func:`mtd.model.rssm.sample_index`
-    (float32 softmax, index ``#{cdf < u}``) in one pass, without the float32 copy of the
-    logits. The CDF is summed in float32 as there, though not in the same order of roundings,
-    so a uniform within a float32 rounding of a CDF step may pick the neighbouring class. No
-    autograd (see :func:`rollout_fusable`)."""
+    """The sampled classes of categorical bf16 ``logits`` (N, S, C) at the uniforms ``u``
+    (N, S), as int32 indices (N, S), no one-hot: the inverse-CDF sampling of
+    :func:`mtd.model.rssm.sample_index` (float32 softmax, index ``#{cdf < u}``) in one pass,
+    without the float32 copy of the logits. The CDF is summed in float32 as there, though not
+    in the same order of roundings, so a uniform within a float32 rounding of a CDF step may
+    pick the neighbouring class. No autograd (see :func:`rollout_fusable`)."""
     return _sample_bf16(logits, u, onehot=False)[0]
 
 

@@ -82,3 +82,26 @@ def test_training_benchmark_refuses_bad_arguments_and_says_why(capsys, one_threa
     # finished, so no update can run, and the benchmark says so instead of dividing by zero
     assert training.main(["--config", "tiny", "--prefill", "1", "--updates", "1"]) == 1
     assert "no learner update ran" in capsys.readouterr().out
+
+
+def test_training_benchmark_ends_the_prefill_where_the_policy_first_acts():
+    """The prefill's figure is the random-policy env alone: it ends at the policy's first call
+    (the loop acts from the first step after the prefill), not at the first update, which
+    waits for a finished episode in replay and so could count acting steps as prefill."""
+    import time
+    from types import SimpleNamespace
+
+    from mtd.bench import training
+
+    calls = []
+    agent = SimpleNamespace(policy=lambda obs, state: calls.append((obs, state)) or (7, state))
+    marks: dict[str, float] = {}
+    training._mark_acting(agent, marks)
+    assert marks == {} and calls == []  # wrapping is not acting
+    before = time.perf_counter()
+    assert agent.policy("obs", None) == (7, None)
+    after = time.perf_counter()
+    assert list(marks) == ["acting"] and before <= marks["acting"] <= after
+    first = marks["acting"]
+    assert agent.policy("obs2", "s") == (7, "s")  # later calls pass through, mark unchanged
+    assert marks == {"acting": first} and calls == [("obs", None), ("obs2", "s")]

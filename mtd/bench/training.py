@@ -6,7 +6,9 @@ config's ``replay.prefill``), then ``--updates`` learner updates, one per ``run.
 env steps, acting with the agent's policy in between, relabeling with ``--strategy``. Prints
 
 * the seconds spent building the envs, then the prefill's env steps per second (random
-  policy, the env alone; env construction is not in it);
+  policy, the env alone: from the loop's start to the policy's first action; env
+  construction is not in it, nor the wait for a first finished episode that the first update
+  may need);
 * the training phase: updates, env steps and their rates end to end (env, acting, replay
   sampling and the learner together);
 * the learner's ``train_step`` timed inside the loop (CUDA synchronised after each): the cold
@@ -45,6 +47,20 @@ def _timed(agent, times: list[float]):
         return out
 
     agent.train_step = train_step
+
+
+def _mark_acting(agent, marks: dict[str, float]):
+    """Wraps ``agent.policy`` so that ``marks["acting"]`` holds the time of its first call: the
+    loop acts with the policy from the first step after the prefill, so that is where the
+    random-policy prefill ends (the first update can come later: it waits for a finished
+    episode in replay)."""
+    policy = agent.policy
+
+    def first_call(*args, **kwargs):
+        marks.setdefault("acting", time.perf_counter())
+        return policy(*args, **kwargs)
+
+    agent.policy = first_call
 
 
 def _mean(rows: list[dict], key: str) -> float | None:
@@ -86,16 +102,16 @@ def main(argv: list[str] | None = None) -> int:
     agent = _make_agent(cfg, spec, args.seed)
     times: list[float] = []
     _timed(agent, times)
-    rows: list[dict] = []
     marks: dict[str, float] = {}
+    _mark_acting(agent, marks)
+    rows: list[dict] = []
     t0 = time.perf_counter()
 
     def on_update(n: int, m: dict) -> None:
-        if n == 1:
-            marks["first_update"] = time.perf_counter() - times[-1]
         rows.append(m)
 
-    prefill, every = cfg.replay.prefill, cfg.run.train_every
+    every, n = cfg.run.train_every, cfg.run.envs_per_actor
+    prefill = -(-cfg.replay.prefill // n) * n  # the loop steps its n envs together: rounds up
     steps = prefill + args.updates * every
     _, result = train(cfg, args.strategy, steps, seed=args.seed, agent=agent,
                       on_update=on_update)
@@ -106,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
               f"env's episode length times run.envs_per_actor ({cfg.run.envs_per_actor})")
         return 1
     t_setup = total - result.seconds  # building the envs, replay and collector in train()
-    t_prefill = marks.get("first_update", t0 + total) - t0 - t_setup
+    # the prefill ends where the policy first acts (the whole run when it never did)
+    t_prefill = marks.get("acting", t0 + total) - t0 - t_setup
     t_train = total - t_setup - t_prefill
     window = min(args.window, len(rows))
     warm = times[1:] or times

@@ -265,8 +265,12 @@ def test_bad_assignment_distribution(bad):
 
 
 def test_bad_constructor_args():
-    with pytest.raises(ValueError, match="length"):
+    with pytest.raises(ValueError, match=r"length must be an integer >= 1 \(steps\), got 0"):
         MultiTaskCrafter(length=0)
+    for bad in (2.5, 3.0, True, "100"):  # int() would take these (2.5 as 2 steps)
+        with pytest.raises(ValueError, match=r"length must be an integer >= 1 \(steps\), got "):
+            MultiTaskCrafter(length=bad)
+    assert MultiTaskCrafter(length=np.int64(5))._length == 5  # NumPy integers are integers
     with pytest.raises(ValueError, match="render_mode"):
         MultiTaskCrafter(render_mode="human")
     for bad in (float("nan"), float("inf")):

@@ -19,10 +19,16 @@ def test_check_env():
 
 @pytest.mark.parametrize("kwargs, match", [
     ({"num_task": 2}, "unexpected keyword argument 'num_task'"),
-    ({"length": 0}, "length must be a positive number"),
-    ({"grid": 2, "num_tasks": 8}, "grid must be at least 3"),
-    ({"num_tasks": 9}, r"num_tasks must be in \[1, 8\]"),
-    ({"num_tasks": 0}, r"num_tasks must be in \[1, 8\]"),
+    ({"length": 0}, r"length must be an integer >= 1 \(steps\), got 0"),
+    ({"grid": 2, "num_tasks": 8}, r"grid must be an integer >= 3 \(cells\), got 2"),
+    ({"num_tasks": 9}, r"num_tasks must be an integer in \[1, 8\], got 9"),
+    ({"num_tasks": 0}, r"num_tasks must be an integer in \[1, 8\]"),
+    # int() would cut these silently (length 2.7 ran 2 steps, True made one task)
+    ({"length": 2.7}, r"length must be an integer >= 1 \(steps\), got 2.7 \(float\)"),
+    ({"length": 2.0}, r"length must be an integer >= 1 \(steps\), got 2.0 \(float\)"),
+    ({"grid": 3.9}, r"grid must be an integer >= 3 \(cells\), got 3.9"),
+    ({"num_tasks": True}, r"num_tasks must be an integer in \[1, 8\], got True \(bool\)"),
+    ({"length": "10"}, r"length must be an integer >= 1 \(steps\), got '10' \(str\)"),
     ({"grid": 5, "size": (16, 16)}, "too small for a 5-cell room"),
     ({"size": (32, 32, 3)}, r"size must be \(width, height\) in pixels"),
     ({"render_mode": "human"}, "render_mode"),

@@ -14,7 +14,7 @@ import operator
 
 import numpy as np
 
-__all__ = ["TaskAssignment", "check_action", "check_distribution"]
+__all__ = ["TaskAssignment", "check_action", "check_count", "check_distribution"]
 
 
 def check_action(action, n: int) -> int:
@@ -28,6 +28,24 @@ def check_action(action, n: int) -> int:
     if not 0 <= a < n:
         raise ValueError(f"action must be an integer in [0, {n}), got {a}")
     return a
+
+
+def check_count(name: str, value, low: int, high: int | None = None, what: str = "") -> int:
+    """``value`` as an int in ``[low, high]`` (no upper bound for None); a float (even 2.0, as
+    ``int()`` would silently cut 2.7 to 2), a bool or a number out of range is refused with a
+    ValueError naming ``name`` and what is valid (``what``: the unit, e.g. "steps")."""
+    valid = f"an integer >= {low}" if high is None else f"an integer in [{low}, {high}]"
+    valid += f" ({what})" if what else ""
+    try:
+        if isinstance(value, (bool, np.bool_)):
+            raise TypeError
+        n = operator.index(value)
+    except TypeError:
+        raise ValueError(f"{name} must be {valid}, got {value!r} "
+                         f"({type(value).__name__})") from None
+    if n < low or (high is not None and n > high):
+        raise ValueError(f"{name} must be {valid}, got {n}")
+    return n
 
 
 def check_distribution(p: Sequence[float] | None, k: int) -> np.ndarray:

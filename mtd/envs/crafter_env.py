@@ -28,7 +28,7 @@ import numpy as np
 from gymnasium import spaces
 
 from mtd.envs import worldgen
-from mtd.envs.assignment import TaskAssignment, check_action
+from mtd.envs.assignment import TaskAssignment, check_action, check_count
 from mtd.tasks import NUM_TASKS, TASKS
 
 __all__ = ["MIN_SIZE", "MultiTaskCrafter", "make_deterministic"]
@@ -81,15 +81,14 @@ class MultiTaskCrafter(gym.Env):
         render_mode: str | None = None,
         fast_worldgen: bool = True,
     ):
-        if int(length) < 1:
-            raise ValueError(f"length must be a positive number of steps, got {length!r}")
+        length = check_count("length", length, 1, what="steps")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if not np.isfinite(float(health_reward)):
             raise ValueError(f"health_reward must be a finite number, got {health_reward!r}")
         self.num_tasks = NUM_TASKS
         self._tasks = TaskAssignment(NUM_TASKS, assignment)
-        self._length = int(length)
+        self._length = length
         self._health_reward = float(health_reward)
         self._default_seed = seed
         self.render_mode = render_mode

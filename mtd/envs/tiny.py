@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from mtd.envs.assignment import TaskAssignment, check_action
+from mtd.envs.assignment import TaskAssignment, check_action, check_count
 
 __all__ = ["TinyMultiTask"]
 
@@ -39,21 +39,17 @@ class TinyMultiTask(gym.Env):
     def __init__(self, num_tasks: int = 4, grid: int = 5, length: int = 24,
                  seed: int | None = None, size: Sequence[int] = (64, 64),
                  assignment: Sequence[float] | None = None, render_mode: str | None = None):
-        if int(grid) < 3:
-            raise ValueError(f"grid must be at least 3 cells, got {grid!r}")
-        if not 1 <= int(num_tasks) <= 8:  # the 4 corners and the 4 middles of the walls
-            raise ValueError(f"num_tasks must be in [1, 8], got {num_tasks!r}")
-        if int(length) < 1:
-            raise ValueError(f"length must be a positive number of steps, got {length!r}")
+        grid = check_count("grid", grid, 3, what="cells")
+        num_tasks = check_count("num_tasks", num_tasks, 1, 8)  # 4 corners, 4 middles of walls
+        length = check_count("length", length, 1, what="steps")
         size = tuple(size)
         if len(size) != 2:
             raise ValueError(f"size must be (width, height) in pixels, got {size!r}")
-        if min(int(s) for s in size) // int(grid) < 5:
+        if min(int(s) for s in size) // grid < 5:
             raise ValueError(f"size {tuple(size)!r} is too small for a {grid}-cell room: each "
-                             f"cell needs at least 5 pixels, i.e. size >= {5 * int(grid)}")
+                             f"cell needs at least 5 pixels, i.e. size >= {5 * grid}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        num_tasks, grid = int(num_tasks), int(grid)
         self.num_tasks = num_tasks
         self.task_names = tuple(f"touch_{c}" for c in
                                 ("red", "green", "blue", "yellow", "magenta", "cyan", "orange",
@@ -62,7 +58,7 @@ class TinyMultiTask(gym.Env):
         # size is (width, height) in pixels, as Crafter's (and so env.size) means it; the
         # image is (height, width, 3)
         width, height = (int(s) for s in size)
-        self._grid, self._length, self._size = grid, int(length), (height, width)
+        self._grid, self._length, self._size = grid, length, (height, width)
         self._tasks = TaskAssignment(num_tasks, assignment)
         self._default_seed = seed
         self.render_mode = render_mode

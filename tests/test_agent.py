@@ -62,6 +62,24 @@ def test_random_batch_follows_the_contract():
     assert (b["task"].sum(-1) == 1).all() and (b["action"][b["is_first"]] == 0).all()
 
 
+def test_a_batch_without_unmasked_steps_updates_the_world_model_only():
+    """No unmasked state, no imagination start: the world model still learns from the images
+    (weighted by valid), the actor and critic are not updated and report no metrics."""
+    agent = _agent()
+    batch = _batch()
+    batch["mask"][:] = 0
+    actor = [p.detach().clone() for p in agent.actor.parameters()]
+    critic = [p.detach().clone() for p in agent.critic.parameters()]
+    model = [p.detach().clone() for p in agent.wm.parameters()]
+    m = agent.train_step(batch)
+    assert m["imag_starts"] == 0 and m["image_loss"] > 0 and m["model_grad_norm"] > 0
+    assert not {"actor_loss", "critic_loss", "actor_grad_norm", "imag_return"} & set(m)
+    assert all(torch.equal(a, b) for a, b in zip(actor, agent.actor.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(critic, agent.critic.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(model, agent.wm.parameters()))
+    assert agent.updates == 1
+
+
 def test_train_step_metrics_and_update():
     agent = _agent()
     before = _params(agent)

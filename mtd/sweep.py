@@ -286,6 +286,10 @@ def run_sweep(strategies: Sequence[str] | str, seeds: int | Sequence[int], steps
     asked_config = config_to_dict(cfg)
     launch = list(launch_cmd) if launch_cmd else _default_launch()
     logdir = Path(logdir)
+    for d in (logdir, *logdir.parents):  # a file in the way: every run would fail to start
+        if d.exists() and not d.is_dir():
+            raise SweepError(f"--logdir {str(logdir)!r}: {str(d)!r} is a file, not a "
+                             "directory; give a directory (it is created when missing)")
     runs = plan(names, seed_list, logdir)
     for spec in runs:
         spec.state = run_state(spec, steps, str(config), asked_config)
@@ -308,8 +312,12 @@ def run_sweep(strategies: Sequence[str] | str, seeds: int | Sequence[int], steps
         return 0
 
     logs = logdir / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
-    _write_manifest(logdir, names, seed_list, steps, config, overrides, runs)
+    try:  # nothing has started yet: a refusal (exit 2), not a traceback
+        logs.mkdir(parents=True, exist_ok=True)
+        _write_manifest(logdir, names, seed_list, steps, config, overrides, runs)
+    except OSError as exc:
+        raise SweepError(f"--logdir {str(logdir)!r}: cannot write there: "
+                         f"{exc.strerror or exc}") from None
     stop = {"signal": 0}
 
     def on_signal(signum, frame):
@@ -384,6 +392,12 @@ def _finish(spec: RunSpec, logs: Path, log) -> None:
         score = summary.get("overall_score")
         log(f"  {spec.name}: finished in {took}, {summary.get('env_steps', 0):,} env steps, "
             f"Overall {score:.2f}" if score is not None else f"  {spec.name}: finished")
+    elif rc == 0 and summary and summary.get("stopped_by_signal") and not summary.get("error"):
+        # stopped cleanly by a signal that reached the run before the sweep (``ray job stop``
+        # signals both): its summary is written, --resume (or the same sweep) continues it
+        spec.result = "stopped"
+        log(f"  {spec.name}: stopped by a signal after {took}, "
+            f"{summary.get('env_steps', 0):,} env steps; run the sweep again to resume it")
     else:
         why = f"exit {rc}" if rc else "exited 0 without a finished summary.json"
         spec.result = f"failed: {why}"
@@ -433,7 +447,7 @@ def _report(runs: Sequence[RunSpec], logdir: Path, steps: int, log) -> None:
         report.write_report(dirs, logdir / "report", steps=steps,
                             failed={r.path: r.result.partition("failed: ")[2] for r in runs
                                     if r.result.startswith("failed")})
-    except (runlog.RunDirError, ValueError) as exc:
+    except (runlog.RunDirError, ValueError, OSError) as exc:  # the runs' results stand
         log(f"sweep: report failed: {exc}")
         return
     log(f"sweep: report in {logdir / 'report' / 'report.md'}")

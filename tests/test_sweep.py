@@ -422,3 +422,67 @@ def test_a_launch_that_exits_0_without_a_finished_summary_counts_as_failed(tmp_p
         spec.proc = types.SimpleNamespace(returncode=0)
         _finish(spec, tmp_path / "logs", lines.append)
         assert spec.result.startswith(want), (finished, spec.result)
+
+
+def test_a_run_stopped_by_a_signal_before_the_sweep_saw_it_is_stopped_not_failed(tmp_path):
+    """``ray job stop`` signals the sweep and its runs; a run that got SIGTERM first exits 0
+    with ``finished: false, stopped_by_signal: true``: that is a clean stop (the report says
+    "stopped"), not a failure; with an ``error`` in its summary it stays a failure."""
+    import types
+
+    from test_runlog import write_synthetic_run
+
+    from mtd import report
+    from mtd.sweep import RunSpec, _finish
+
+    lines = []
+    for error, want in ((None, "stopped"), ("the learner died", "failed: exited 0")):
+        spec = RunSpec("nr", 0, tmp_path / f"nr-{bool(error)}")
+        write_synthetic_run(spec.path, "nr", 0, 3, finished=None)
+        runlog.write_summary(spec.path, strategy="nr", seed=0,
+                             config={"run": {"train_every": 5}}, env_steps=450, updates=90,
+                             train_ratio_achieved=0.2, finished=False, wall_time_s=1.0,
+                             stopped_by_signal=True, error=error)
+        spec.proc, spec.started = types.SimpleNamespace(returncode=0), time.monotonic()
+        _finish(spec, tmp_path / "logs", lines.append)
+        assert spec.result == want if error is None else spec.result.startswith(want)
+    assert "nr-False: stopped by a signal after 0m00s, 450 env steps; run the sweep again" in \
+        lines[0], lines
+    assert report.load_run(tmp_path / "nr-False").status == "stopped"
+
+
+def test_a_logdir_in_the_way_or_unwritable_is_refused_before_any_run(tmp_path, fake,
+                                                                     monkeypatch):
+    """A file where --logdir (or a folder above it) should be: exit 2 with a line saying so,
+    the dry run too (it planned every run as new); a --logdir it cannot write: the same,
+    not a traceback; nothing started, the file untouched."""
+    launch, calls = fake
+    blocker = tmp_path / "afile"
+    blocker.write_text("x")
+    for logdir in (blocker, blocker / "sweep"):
+        for dry_run in (True, False):
+            with pytest.raises(sweep.SweepError, match=f"{str(blocker)!r} is a file, not a "):
+                sweep.run_sweep("nr", 1, 1000, config="test", logdir=logdir, parallel=1,
+                                launch_cmd=launch, dry_run=dry_run, log=quiet)
+
+    def denied(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(sweep, "_write_manifest", denied)
+    with pytest.raises(sweep.SweepError, match="cannot write there: Permission denied"):
+        sweep.run_sweep("nr", 1, 1000, config="test", logdir=tmp_path / "s", parallel=1,
+                        launch_cmd=launch, log=quiet)
+    assert calls() == [] and blocker.read_text() == "x"
+
+
+def test_a_report_that_cannot_be_written_leaves_the_sweeps_result(tmp_path):
+    """write_report's OSError (here report.md is a folder) is logged as "report failed"; the
+    sweep's exit status stays its runs' (it ended in a traceback)."""
+    from test_runlog import write_synthetic_run
+
+    spec = sweep.RunSpec("nr", 0, tmp_path / "nr-seed0")
+    write_synthetic_run(spec.path, "nr", 0, 3)
+    (tmp_path / "report" / "report.md").mkdir(parents=True)
+    lines = []
+    sweep._report([spec], tmp_path, 1000, lines.append)
+    assert len(lines) == 1 and lines[0].startswith("sweep: report failed: "), lines

@@ -27,6 +27,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from mtd import metrics, runlog
+from mtd.atomic import atomic_write_bytes
 
 __all__ = ["PAPER_ORDER", "PAPER_NAMES", "RunData", "canonical_strategy", "load_run", "expand_paths", "aggregate",
            "build_report", "write_report", "main"]
@@ -357,6 +358,16 @@ def _figure(width: float, height: float):
     return fig
 
 
+def _save(fig, path: Path) -> None:
+    """Renders ``fig`` as PNG into memory and writes it atomically: a report stopped mid-write
+    (``ray job stop``'s SIGKILL, a full disk) leaves the old plot or none, never half of one."""
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    atomic_write_bytes(path, buf.getvalue())
+
+
 def plot_scores(agg: dict, path: Path, title: str = "Crafter scores per strategy") -> None:
     order = sorted(agg, key=lambda s: -agg[s]["overall_score_mean"])
     x = np.arange(len(order))
@@ -375,7 +386,7 @@ def plot_scores(agg: dict, path: Path, title: str = "Crafter scores per strategy
     ax.set_title(f"{title} (mean ± std over seeds, dots: seeds)")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path)
+    _save(fig, path)
 
 
 def plot_per_task(agg: dict, task_names: Sequence[str], path: Path) -> None:
@@ -394,7 +405,7 @@ def plot_per_task(agg: dict, task_names: Sequence[str], path: Path) -> None:
     ax.set_title("Per-task success per strategy (mean over seeds)")
     ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.subplots_adjust(left=0.07, right=0.9, top=0.92, bottom=0.3)
-    fig.savefig(path)
+    _save(fig, path)
 
 
 def rolling_success(run: RunData, window: int) -> tuple[np.ndarray, np.ndarray]:
@@ -431,7 +442,7 @@ def plot_curve(run: RunData, path: Path, window: int) -> list[str]:
     if ever.any():
         ax.legend(fontsize="x-small", ncol=2, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.subplots_adjust(left=0.08, right=0.62, top=0.92, bottom=0.11)
-    fig.savefig(path)
+    _save(fig, path)
     return [names[j] for j in np.flatnonzero(ever)]
 
 
@@ -513,7 +524,8 @@ def write_report(paths: Sequence[str | Path], out: str | Path, steps: int | None
         drawn = plot_curve(r, out / png, window)
         plots["curves"][r.label] = png
         plots.setdefault("curve_tasks", {})[r.label] = drawn
-    (out / "report.md").write_text(build_markdown(runs, agg, eval_agg, task_names, steps, plots))
+    atomic_write_bytes(out / "report.md", build_markdown(runs, agg, eval_agg, task_names, steps,
+                                                         plots).encode())
     data = {
         "steps": steps, "task_names": task_names, "std": "sample (ddof=1) over seeds",
         "rates": "percent",

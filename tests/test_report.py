@@ -229,6 +229,32 @@ def test_plots_are_valid_pngs_and_curves_omit_never_completed_tasks(tmp_path):
     assert steps.tolist() == [120 * (i + 1) for i in range(30)]
 
 
+def test_a_report_that_fails_mid_write_leaves_the_earlier_one_whole(tmp_path, monkeypatch):
+    """report.md and the plots are written atomically, as report.json: a write that fails
+    (a full disk here; a SIGKILL alike) leaves the earlier report's files as they were and no
+    temporary file (report.md was written in place and could be cut mid-row)."""
+    import mtd.atomic
+
+    runs = [tmp_path / "nr-0", tmp_path / "cpa-0"]
+    write_synthetic_run(runs[0], "nr", 0, 20)
+    write_synthetic_run(runs[1], "cpa", 0, 20)
+    out = tmp_path / "out"
+    report.write_report(runs[:1], out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert {"report.md", "report.json", "scores.png", "per_task.png"} <= set(before)
+
+    def full(fd):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(mtd.atomic.os, "fsync", full)
+    with pytest.raises(OSError, match="No space left"):
+        report.write_report(runs, out)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    monkeypatch.undo()
+    report.write_report(runs, out)  # and the next report replaces them
+    assert "cpa" in (out / "report.md").read_text()
+
+
 def test_strategy_spellings_group_together_and_empty_runs_are_listed(tmp_path):
     write_synthetic_run(tmp_path / "a", "cpa", 0, 10)
     write_synthetic_run(tmp_path / "b", "CPA", 1, 10)

@@ -74,7 +74,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def _check_address(address: str) -> None:
     """Fails fast when nothing listens at a ``host:port`` address."""
-    if address in ("auto", "local"):
+    if address == "auto":
         return
     target = address.split("://", 1)[-1]
     host, _, port = target.rpartition(":")
@@ -171,14 +171,19 @@ def prepare(args: argparse.Namespace) -> dict:
         try:
             info = runlog.read_run_info(run_dir)
             state = runlog._read_json(run_dir / "state.json")  # the driver reads them once
-            runlog._read_json(run_dir / runlog.CHECKPOINT_DIR / "learner.json")  # Ray is up
+            learner = runlog._read_json(run_dir / runlog.CHECKPOINT_DIR / "learner.json")
         except runlog.RunDirError as exc:
             raise UsageError(f"--resume {str(run_dir)!r}: {exc}") from None
         _check_run_info(run_dir, info)
+        # the counters the driver reads once Ray is up: refused here, not as a traceback there
+        for name, data, keys in (("state.json", state, ("env_steps", "updates")),
+                                 ("learner.json", learner, ("updates",))):
+            for key in keys:  # (_read_json refused a file that is not a JSON object)
+                value = (data or {}).get(key, 0)
+                if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                    raise UsageError(f"--resume {str(run_dir)!r}: {name}'s {key} is "
+                                     f"{value!r}, not a count")
         taken = (state or {}).get("env_steps", 0)
-        if isinstance(taken, bool) or not isinstance(taken, int) or taken < 0:
-            raise UsageError(f"--resume {str(run_dir)!r}: state.json's env_steps is "
-                             f"{taken!r}, not a count")
         if args.steps is not None and args.steps <= taken:
             raise UsageError(f"--steps {args.steps} is not above the {taken} env steps the "
                              "resumed run has taken; leave it out to go on to the run's "
@@ -242,15 +247,47 @@ def prepare(args: argparse.Namespace) -> dict:
         if blocker is not None:
             raise UsageError(f"--logdir {str(run_dir)!r}: {str(blocker)!r} is a file, not a "
                              "directory; pick another directory")
+        stray = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK) \
+            if run_dir.is_dir() else []
+        if stray:  # a learner would load a stray checkpoint, shards adopt or evict episodes
+            raise UsageError(f"--logdir {str(run_dir)!r} exists but is not a run directory "
+                             f"(no {runlog.RUN_INFO}; it holds {', '.join(stray[:3])}"
+                             f"{', ...' if len(stray) > 3 else ''}); move it away or pick "
+                             "another directory")
     if steps <= cfg.replay.prefill:
         raise UsageError(f"--steps {steps} must exceed the prefill of {cfg.replay.prefill} "
                          "env steps (replay.prefill) for the learner to train")
     address = args.address or os.environ.get("RAY_ADDRESS") or None
+    if address == "local":  # Ray's name for a new local instance: the embedded Ray, sized
+        address = None      # and checked for CUDA as without an address (mtd.sweep passes it)
     if address:
         _check_address(address)
     return {"cfg": cfg, "strategy": strategy, "seed": seed, "steps": steps,
             "run_dir": run_dir.resolve(), "config_name": config_name, "address": address,
-            "resume": bool(args.resume), "warnings": warned}
+            "resume": bool(args.resume), "warnings": warned,
+            "stored_cfg": stored if args.resume else None}
+
+
+SPEC_KEYS = ("num_tasks", "task_names", "num_actions", "image_shape")
+
+
+def _check_resumed_env(plan: dict, spec: dict) -> None:
+    """A resume's ``--set env.*`` must leave the env's tasks, actions and image shape as
+    stored: replay's episodes (and the checkpoint, when there is one) hold them. Checked
+    before the driver rewrites run.json, which it does first; without a checkpoint nothing
+    else would catch it until every episode sent to replay was refused."""
+    from mtd.loop import env_spec
+
+    stored = plan.get("stored_cfg")
+    if stored is None or stored.env == plan["cfg"].env:
+        return
+    before = env_spec(stored)
+    diffs = [f"{k} {spec[k]!r} (stored {before[k]!r})" for k in SPEC_KEYS
+             if spec[k] != before[k]]
+    if diffs:
+        raise UsageError(f"--resume: the env overrides change {'; '.join(diffs)}; the run's "
+                         "replay holds episodes of the stored env: leave those env keys as "
+                         "stored")
 
 
 def _connect(address: str | None, cfg) -> bool:
@@ -278,18 +315,20 @@ def _connect(address: str | None, cfg) -> bool:
     return True
 
 
-def _check_checkpoint(plan: dict, spec: dict) -> None:
+def _check_checkpoint(plan: dict, spec: dict) -> int:
     """A resumed run's checkpoint must load into the agent its config builds: checked here,
-    before Ray starts, rather than by a learner that would fail to construct."""
+    before Ray starts, rather than by a learner that would fail to construct. Returns its
+    update count, the one the learner restores (0 without a checkpoint); learner.json's can
+    lag it by a checkpoint when a kill fell between the two writes."""
     from mtd.model.checkpoint import check_file
     from mtd.runtime.actors import CHECKPOINT
 
     path = plan["run_dir"] / runlog.CHECKPOINT_DIR / CHECKPOINT
     if not path.is_file():
-        return  # stopped before its first checkpoint: the learner starts afresh
+        return 0  # stopped before its first checkpoint: the learner starts afresh
     try:
-        check_file(path, plan["cfg"].model, spec["num_tasks"], spec["num_actions"],
-                   spec["image_shape"])
+        return check_file(path, plan["cfg"].model, spec["num_tasks"], spec["num_actions"],
+                          spec["image_shape"])
     except ValueError as exc:
         raise UsageError(f"--resume: {exc}") from None
 
@@ -377,7 +416,8 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError(f"the config's env: {exc}") from None
         _check_networks(plan["cfg"], spec)
         if plan["resume"]:
-            _check_checkpoint(plan, spec)
+            _check_resumed_env(plan, spec)
+            plan["checkpoint_updates"] = _check_checkpoint(plan, spec)
         for line in plan["warnings"]:
             print(line, file=sys.stderr)
         lock = _lock_run_dir(plan)  # before Ray starts, which takes seconds to minutes
@@ -399,7 +439,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{plan['config_name']}, {plan['steps']} env steps, seed {plan['seed']}, {where}")
         summary = run_training(plan["cfg"], plan["config_name"], plan["strategy"],
                                plan["steps"], plan["seed"], plan["run_dir"], spec,
-                               resume=plan["resume"], progress=not args.no_progress)
+                               resume=plan["resume"], progress=not args.no_progress,
+                               checkpoint_updates=plan.get("checkpoint_updates"))
     except RunError as exc:
         print(f"\nerror: {exc}", file=sys.stderr)
         return EXIT_FAILED

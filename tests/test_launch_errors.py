@@ -241,11 +241,87 @@ def test_resume_of_a_run_json_with_wrong_kinds_of_values_is_one_line(clean_env, 
     assert len(err.splitlines()) == 1 and match in err, err
 
 
-def test_resume_refuses_a_negative_step_count_in_state_json(clean_env, capsys):
+@pytest.mark.parametrize("name,text,match", [
+    ("state.json", '{"env_steps": -50, "updates": 0}', "state.json's env_steps is -50, not a"),
+    ("state.json", '{"env_steps": 50, "updates": [1]}', "state.json's updates is [1], not a"),
+    ("state.json", '{"env_steps": 50, "updates": true}', "state.json's updates is True, not"),
+    ("state.json", '[50]', "state.json: must hold a JSON object"),
+    ("checkpoints/learner.json", '{"updates": "12x"}', "learner.json's updates is '12x', not"),
+    ("checkpoints/learner.json", '{"updates": 1.5}', "learner.json's updates is 1.5, not a"),
+])
+def test_resume_refuses_counters_that_are_not_counts(clean_env, capsys, name, text, match):
+    """The driver reads state.json's and learner.json's counters once Ray is up: a damaged
+    one was a traceback (exit 1) there; now one line, exit 2, before anything starts."""
+    import ray
+
     run = _test_run(clean_env)
-    (run / "state.json").write_text('{"env_steps": -50, "updates": 0}')
+    (run / name).parent.mkdir(exist_ok=True)
+    (run / name).write_text(text)
     assert launch.main(["--resume", str(run)]) == 2
-    assert "state.json's env_steps is -50, not a count" in capsys.readouterr().err
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err, err
+    assert (run / name).read_text() == text and not ray.is_initialized()
+
+
+def test_address_local_is_the_embedded_ray(clean_env, monkeypatch):
+    """``local`` (Ray's name for a new local instance; mtd.sweep passes it) is the embedded
+    Ray, sized for the config and checked for CUDA; it was taken for a cluster address."""
+    args = ["--strategy", "cpa", "--config", "test", "--logdir", str(clean_env / "r")]
+    assert launch.prepare(launch.parse_args(args + ["--address", "local"]))["address"] is None
+    monkeypatch.setenv("RAY_ADDRESS", "local")
+    assert launch.prepare(launch.parse_args(args))["address"] is None
+    assert launch.prepare(launch.parse_args(args + ["--address", "auto"]))["address"] == "auto"
+
+
+def test_a_new_run_into_a_folder_holding_other_files_is_refused(clean_env, capsys):
+    """Without run.json the folder is not a run, but a learner would load a checkpoint left
+    there and the shards adopt (or evict) stray episode files: refused, as the sweep does; a
+    folder holding only a launch lock (a launch refused after taking it) is fine."""
+    logdir = clean_env / "r"
+    (logdir / "replay" / "shard_0").mkdir(parents=True)
+    (logdir / "replay" / "shard_0" / "000000000000.mtde").write_bytes(b"x")
+    (logdir / "notes.txt").write_text("mine")
+    argv = ["--strategy", "cpa", "--config", "test", "--logdir", str(logdir)]
+    assert launch.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "exists but is not a run directory (no run.json; " \
+        "it holds notes.txt, replay); move it away" in err, err
+    assert (logdir / "notes.txt").read_text() == "mine"
+    assert (logdir / "replay" / "shard_0" / "000000000000.mtde").read_bytes() == b"x"
+    empty = clean_env / "e"
+    empty.mkdir()
+    (empty / launch.LOCK).write_text("")
+    argv[-1] = str(empty)
+    assert launch.prepare(launch.parse_args(argv))["run_dir"] == empty.resolve()
+
+
+def test_a_resume_whose_env_overrides_change_the_tasks_is_refused(clean_env, capsys):
+    """Without a checkpoint nothing else caught it: the driver rewrote run.json with the new
+    env and deleted summary.json, then every episode was refused by replay (K=3 against the
+    stored K=4), and every later resume kept the damage. Other env keys pass."""
+    import ray
+
+    from mtd.config import load_config
+
+    run = clean_env / "run"
+    runlog.write_run_info(run, runlog.make_run_info("cpa", 0, load_config("tiny"), "tiny",
+                                                    3000))
+    runlog.atomic_write_json(run / "summary.json", {"finished": False, "env_steps": 200})
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    assert launch.main(["--resume", str(run), "--set", "env.tiny_tasks=3"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--resume: the env overrides change num_tasks 3 " \
+        "(stored 4); task_names" in err, err
+    assert launch.main(["--resume", str(run), "--set", "env.size=[16,16]", "--set",
+                        "model.encoder_kernels=[4,4]", "--set",
+                        "model.decoder_kernels=[5,8]"]) == 2  # networks that fit 16 x 16
+    assert "image_shape (16, 16, 3) (stored (32, 32, 3))" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before
+    assert not ray.is_initialized()
+    plan = launch.prepare(launch.parse_args(["--resume", str(run), "--set", "env.length=12"]))
+    from mtd.loop import env_spec
+
+    launch._check_resumed_env(plan, env_spec(plan["cfg"]))  # the same tasks and images: fine
 
 
 @pytest.mark.parametrize("where", ["file", "under-file"])
@@ -274,7 +350,12 @@ def test_resume_checks_the_checkpoint_before_anything_starts(clean_env, capsys):
     agent = Agent(cfg, spec["num_tasks"], spec["num_actions"], spec["image_shape"])
     agent.save(run / "checkpoints" / "latest.ckpt")
     args = launch.parse_args(["--resume", str(run)])
-    launch._check_checkpoint(launch.prepare(args), spec)  # intact and fitting: fine
+    agent.updates = 37
+    agent.save(run / "checkpoints" / "latest.ckpt")
+    runlog.atomic_write_json(run / "checkpoints" / "learner.json", {"updates": 30})
+    # intact and fitting: fine, and its count is what the learner restores (learner.json,
+    # written after it, lags it when a kill fell between the two writes)
+    assert launch._check_checkpoint(launch.prepare(args), spec) == 37
     assert launch.main(["--resume", str(run), "--set", "model.deter=32"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "does not match this agent: model.deter" in err, err

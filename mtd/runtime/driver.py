@@ -199,15 +199,20 @@ class _Progress:
 
 def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed: int,
                  run_dir: Path, spec: dict, resume: bool = False, progress: bool = True,
-                 poll_s: float = 0.5, log=print) -> dict:
-    """Runs (or resumes) a training run in ``run_dir`` on the connected Ray; returns the summary."""
+                 poll_s: float = 0.5, log=print, checkpoint_updates: int | None = None) -> dict:
+    """Runs (or resumes) a training run in ``run_dir`` on the connected Ray; returns the summary.
+
+    ``checkpoint_updates``: a resume's update count as its checkpoint holds it (what
+    mtd.launch's check read; None: ``checkpoints/learner.json``'s, which is written after the
+    checkpoint and so can lag it by one checkpoint after a kill between the two)."""
     from torch.utils.tensorboard import SummaryWriter
 
     run_dir = Path(run_dir)
     t_start = time.time()
     if resume:
         state = read_state(run_dir)
-        updates = _learner_updates(run_dir)
+        updates = (_learner_updates(run_dir) if checkpoint_updates is None
+                   else int(checkpoint_updates))
         log(f"resuming {run_dir} at {state['env_steps']} env steps, {updates} updates")
         # run.json follows the run: the config and budget it goes on with (so that the next
         # --resume starts from them, not from the first start's), and one entry per resume

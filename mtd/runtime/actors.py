@@ -93,7 +93,9 @@ class EnvActor:
         self.coordinator = coordinator
         self.shards = shards
         self.max_pending = max_pending
-        nonce = _restarted() * (1 + int(time.time()) % 1000)  # a restarted actor: new worlds
+        # a restarted actor: new worlds, a nonce no other restart of it draws (the time in
+        # seconds modulo 1000 repeated for two restarts in one second, or 1000 s apart)
+        nonce = _restarted() * (1 + int.from_bytes(os.urandom(7), "little"))
         *env_seeds, base = actor_seeds(seed, index, segment, nonce,
                                        self.cfg.run.envs_per_actor)
         envs = [make_env(self.cfg.env, seed=s) for s in env_seeds]
@@ -342,6 +344,7 @@ class Learner:
             self.agent.load(self.ckpt_dir / CHECKPOINT)
             self.restored = True
         self.epoch = ray.get(coordinator.restore.remote(self.agent.updates))
+        self._updates0 = self.agent.updates  # restored ones: not this process's
         self._writer = None
         self._sizes: list[int] | None = None  # steps (or episodes) per shard, last reported
         self._size_key = "episodes" if self.cfg.replay.prioritize_ends else "steps"
@@ -469,6 +472,7 @@ class Learner:
         return {"updates": self.agent.updates, "wait_s": self.wait_s, "train_s": self.train_s,
                 "torch_threads": torch.get_num_threads(),
                 "wait_fraction": self.wait_s / total if total else 0.0,
-                "updates_per_s": self.agent.updates / total if total else 0.0,
+                # this process's updates over its time (a restored count is not of it)
+                "updates_per_s": (self.agent.updates - self._updates0) / total if total else 0.0,
                 "restored": self.restored,
                 "node_id": ray.get_runtime_context().get_node_id()}

@@ -71,11 +71,13 @@ available_node_types:
 
 head_node_type: head
 
-# The checkout you run `ray up` from replaces the project copy baked into the image, and the
-# token of `ray get-auth-token --generate` authenticates every node and your job submissions.
+# The checkout you run `ray up` from replaces the project copy baked into the image. The
+# token of `ray get-auth-token --generate` authenticates every node and your job submissions:
+# `ray up` ships ~/.ray/auth_token itself (a mount of our own at another spelling of that path,
+# /home/ray/.ray/auth_token, made Ray add its own too, and docker refused the two as a
+# duplicate mount point). Git-ignored files (.peer's 210 MB, .whl, build output) stay home.
 file_mounts:
   /home/ray/mtd: .
-  /home/ray/.ray/auth_token: ~/.ray/auth_token
 cluster_synced_files: []
 file_mounts_sync_continuously: false
 rsync_exclude:
@@ -83,7 +85,8 @@ rsync_exclude:
   - .venv
   - runs
   - "**/__pycache__"
-rsync_filter: []
+rsync_filter:
+  - .gitignore
 
 # On the host, before the container starts: the shared run storage.
 initialization_commands:

@@ -41,9 +41,12 @@ spec:
                 limits: {cpu: "2", memory: 8Gi}
               volumeMounts:
                 - {name: runs, mountPath: /mnt/runs}
+                - {name: shm, mountPath: /dev/shm}   # the object store (64 MiB by default)
           volumes:
             - name: runs
               persistentVolumeClaim: {claimName: mtd-runs}
+            - name: shm
+              emptyDir: {medium: Memory, sizeLimit: 2Gi}
     workerGroupSpecs:
       - groupName: gpu-learner
         replicas: 1
@@ -84,6 +87,9 @@ spec:
                   limits: {cpu: "4", memory: 16Gi}
                 volumeMounts:
                   - {name: runs, mountPath: /mnt/runs}
+                  - {name: shm, mountPath: /dev/shm}   # the shards build batches there
             volumes:
               - name: runs
                 persistentVolumeClaim: {claimName: mtd-runs}
+              - name: shm
+                emptyDir: {medium: Memory, sizeLimit: 4Gi}

@@ -92,6 +92,26 @@ def test_launcher_config_is_valid_for_ray():
             assert (ROOT / local).exists(), f"file_mounts source {local} missing"
 
 
+def test_launcher_leaves_the_token_mount_to_ray_and_syncs_no_ignored_files():
+    """``ray up`` mounts ~/.ray/auth_token itself unless file_mounts has exactly that key: a
+    mount of our own at /home/ray/.ray/auth_token (the same file in the container) made two,
+    and docker refuses a duplicate mount point. The checkout's git-ignored files (.peer's
+    210 MB of sheeprl, wheels) are not synced to every node."""
+    from ray.autoscaler._private.auth_token import AUTH_TOKEN_REMOTE_PATH
+
+    cfg = load("ray-cluster.yaml")
+    assert not [r for r in cfg["file_mounts"] if r.rstrip("/").endswith(".ray/auth_token")]
+    assert AUTH_TOKEN_REMOTE_PATH not in cfg["file_mounts"]  # ray up adds it
+    assert ".gitignore" in cfg["rsync_filter"]
+    ignored = (ROOT / ".gitignore").read_text().split()
+    assert {".peer/", ".whl/"} <= set(ignored)
+
+
+def test_dockerignore_keeps_caches_and_build_output_out_of_the_images():
+    ignored = (ROOT / ".dockerignore").read_text().split()
+    assert {"**/__pycache__", ".venv", ".peer", ".whl", "runs"} <= set(ignored)
+
+
 def test_launcher_resources_fit_the_paper_config():
     cfg = load("ray-cluster.yaml")
     paper = load_config("paper")
@@ -221,6 +241,9 @@ def test_rayjob_images_and_volumes():
         vols = {v["name"]: v for v in g["template"]["spec"]["volumes"]}
         assert vols[mounts["/mnt/runs"]]["persistentVolumeClaim"]["claimName"] == \
             pvc["metadata"]["name"]
+        # Ray's object store lives in /dev/shm: Kubernetes gives a pod 64 MiB there unless a
+        # memory volume is mounted (the head and CPU pods had none)
+        assert vols[mounts["/dev/shm"]]["emptyDir"]["medium"] == "Memory"
     # The cluster's Ray is the images' Ray.
     base = re.search(r"ARG RAY_IMAGE=rayproject/ray:(\d+\.\d+\.\d+)",
                      (DOCKER / "Dockerfile.cpu").read_text()).group(1)

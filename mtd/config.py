@@ -16,6 +16,7 @@ import copy
 import dataclasses
 import difflib
 import math
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -182,8 +183,10 @@ def _type_text(typ: Any) -> str:
 
 
 def _coerce(key: str, value: Any, typ: Any) -> Any:
+    given = value  # as written: the message names it, not a number read from it
+
     def bad() -> ConfigError:
-        return ConfigError(f"config key {key!r} expects {_type_text(typ)}, got {value!r}")
+        return ConfigError(f"config key {key!r} expects {_type_text(typ)}, got {given!r}")
 
     origin = typing.get_origin(typ)
     if typ is bool:
@@ -191,9 +194,14 @@ def _coerce(key: str, value: Any, typ: Any) -> Any:
             return value
         raise bad()
     if typ is int:
+        if isinstance(value, str):  # "2e6" (no dot) and "0100" are strings to the loader
+            try:
+                value = int(value, 10) if value.strip().lstrip("+-").isdigit() else float(value)
+            except (ValueError, OverflowError):
+                raise bad() from None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise bad()
-        if isinstance(value, float) and not value.is_integer():
+        if isinstance(value, float) and not value.is_integer():  # nan and inf too
             raise bad()
         return int(value)
     if typ is float:
@@ -204,7 +212,10 @@ def _coerce(key: str, value: Any, typ: Any) -> Any:
                 raise bad() from None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise bad()
-        return float(value)
+        try:
+            return float(value)
+        except OverflowError:  # an int past float's range
+            raise bad() from None
     if typ is str:
         if not isinstance(value, str):
             raise bad()
@@ -262,6 +273,18 @@ def config_to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
     return out
 
 
+def steps_problem(steps: int, cfg: "Config") -> str | None:
+    """Why an env-step budget ``steps`` cannot train this config (None when it can): the
+    learner's updates are ``(steps - replay.prefill) // run.train_every``, so a budget below
+    the prefill plus one ``train_every`` ends with no update and an untrained checkpoint."""
+    need = cfg.replay.prefill + cfg.run.train_every
+    if steps >= need:
+        return None
+    return (f"--steps {steps} must be at least {need}: the prefill of {cfg.replay.prefill} env "
+            f"steps (replay.prefill) and one run.train_every ({cfg.run.train_every}), for the "
+            "learner to train at all")
+
+
 def apply_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
     """A copy of ``cfg`` with ``section.key=value`` strings applied (values parsed as YAML)."""
     cfg = copy.deepcopy(cfg)
@@ -270,7 +293,7 @@ def apply_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
             raise ConfigError(f"override {item!r} must look like section.key=value")
         key, _, text = item.partition("=")
         try:
-            value = yaml.safe_load(text) if text.strip() else text
+            value = yaml.load(text, Loader=_NumberLoader) if text.strip() else text
         except yaml.YAMLError as exc:
             raise ConfigError(f"override {item!r}: value is not valid YAML ({exc})") from None
         _set(cfg, key.strip(), value)
@@ -323,7 +346,12 @@ def _load_file(name_or_path: str | Path, seen: tuple) -> Config:
     if path.resolve() in seen:
         raise ConfigError(f"config file {str(path)!r} is its own base (a cycle of 'base:')")
     try:
-        data = yaml.load(path.read_text(), Loader=_UniqueKeyLoader)
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:  # unreadable, a directory, not UTF-8
+        raise ConfigError(f"config file {str(path)!r} cannot be read as UTF-8 text: "
+                          f"{getattr(exc, 'strerror', None) or exc}") from None
+    try:
+        data = yaml.load(text, Loader=_UniqueKeyLoader)
     except yaml.YAMLError as exc:
         raise ConfigError(f"config file {str(path)!r} is not valid YAML: "
                           f"{' '.join(str(exc).split())}") from None
@@ -347,7 +375,30 @@ def _load_file(name_or_path: str | Path, seen: tuple) -> Config:
     return config_from_dict(data, base, check=False)
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
+_INT, _FLOAT = "tag:yaml.org,2002:int", "tag:yaml.org,2002:float"
+
+
+class _NumberLoader(yaml.SafeLoader):
+    """YAML's safe loader with YAML 1.2's numbers: PyYAML follows YAML 1.1, which reads
+    ``0100`` as octal 64 and ``1:30`` as base-60 90, silently. Here those stay strings, and
+    :func:`_coerce` reads ``0100`` as 100 (YAML 1.2) and refuses ``1:30``."""
+
+
+_NumberLoader.yaml_implicit_resolvers = {
+    ch: [(tag, rx) for tag, rx in resolvers if tag not in (_INT, _FLOAT)]
+    for ch, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+_NumberLoader.add_implicit_resolver(
+    _INT, re.compile(r"^(?:[-+]?(?:0|[1-9][0-9_]*)|[-+]?0x[0-9a-fA-F_]+|[-+]?0b[01_]+)$"),
+    list("-+0123456789"))
+_NumberLoader.add_implicit_resolver(
+    _FLOAT, re.compile(r"""^(?:[-+]?[0-9][0-9_]*\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                       |[-+]?\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+                       |[-+]?\.(?:inf|Inf|INF)
+                       |\.(?:nan|NaN|NAN))$""", re.X),
+    list("-+0123456789."))
+
+
+class _UniqueKeyLoader(_NumberLoader):
     """YAML's safe loader refusing a key given twice in one mapping (PyYAML keeps the last
     silently: a second ``run:`` section dropped the first one's keys)."""
 

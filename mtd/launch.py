@@ -27,6 +27,7 @@ from pathlib import Path
 
 from mtd import runlog
 from mtd.config import (ConfigError, apply_overrides, config_from_dict, load_config,
+                        steps_problem,
                         same_config)
 
 EXIT_USAGE = 2
@@ -254,9 +255,9 @@ def prepare(args: argparse.Namespace) -> dict:
                              f"(no {runlog.RUN_INFO}; it holds {', '.join(stray[:3])}"
                              f"{', ...' if len(stray) > 3 else ''}); move it away or pick "
                              "another directory")
-    if steps <= cfg.replay.prefill:
-        raise UsageError(f"--steps {steps} must exceed the prefill of {cfg.replay.prefill} "
-                         "env steps (replay.prefill) for the learner to train")
+    problem = steps_problem(steps, cfg)
+    if problem:
+        raise UsageError(problem)
     address = args.address or os.environ.get("RAY_ADDRESS") or None
     if address == "local":  # Ray's name for a new local instance: the embedded Ray, sized
         address = None      # and checked for CUDA as without an address (mtd.sweep passes it)

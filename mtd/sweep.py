@@ -39,7 +39,8 @@ from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
 from mtd import runlog
-from mtd.config import ConfigError, config_to_dict, load_config, same_config
+from mtd.config import (ConfigError, config_to_dict, load_config, same_config,
+                        steps_problem)
 
 __all__ = ["SweepError", "RunSpec", "parse_strategies", "plan", "run_state", "run_resources",
            "parallel_from_resources", "launch_command", "run_sweep", "main"]
@@ -278,9 +279,9 @@ def run_sweep(strategies: Sequence[str] | str, seeds: int | Sequence[int], steps
         cfg = load_config(config, overrides)
     except ConfigError as exc:
         raise SweepError(str(exc)) from None
-    if steps <= cfg.replay.prefill:  # as mtd.launch: every run would exit 2
-        raise SweepError(f"--steps {steps} must exceed the prefill of {cfg.replay.prefill} env "
-                         "steps (replay.prefill) for the learner to train")
+    problem = steps_problem(steps, cfg)
+    if problem:  # as mtd.launch: every run would exit 2
+        raise SweepError(problem)
     # the whole config a run of this sweep would have, against each stored run.json (an
     # edited YAML or a dropped --set is a different run too)
     asked_config = config_to_dict(cfg)

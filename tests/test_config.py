@@ -307,3 +307,53 @@ def test_range_boundaries():  # mutants C1, C3 (killed today only by the message
     assert load_config("test", ["behavior.horizon=2"]).behavior.horizon == 2
     with pytest.raises(ConfigError, match="ratio_tolerance"):
         load_config("test", ["run.ratio_tolerance=1"])
+
+
+def test_a_config_file_that_is_not_utf8_text_is_a_config_error(tmp_path):
+    """It was a UnicodeDecodeError traceback (exit 1) instead of a one-line error."""
+    f = tmp_path / "latin1.yaml"
+    f.write_bytes(b"replay:\n  batch: 4 # caf\xe9\n")
+    with pytest.raises(ConfigError, match=r"latin1.yaml' cannot be read as UTF-8 text"):
+        load_config(f)
+
+
+def test_numbers_are_yaml_1_2_not_octal_or_base_60(tmp_path):
+    """PyYAML's YAML 1.1 read 0100 as octal 64 and 1:00 as base-60 60, silently, in files and
+    in --set; now 0100 is 100 (YAML 1.2) and 1:00 is refused. Plain numbers, floats with and
+    without a dot, booleans and lists load as before."""
+    f = tmp_path / "n.yaml"
+    f.write_text("replay:\n  capacity: 0100\n  batch: 0x10\noptim:\n  model_lr: 3e-4\n"
+                 "  grad_clip: 1.5E+2\nrun:\n  compile: true\n")
+    cfg = load_config(f)
+    assert (cfg.replay.capacity, cfg.replay.batch) == (100, 16)
+    assert cfg.optim.model_lr == 3e-4 and cfg.optim.grad_clip == 150.0 and cfg.run.compile
+    f.write_text("replay:\n  length: 1:00\n")
+    with pytest.raises(ConfigError, match="'replay.length' expects int, got '1:00'"):
+        load_config(f)
+    cfg = load_config("test", ["replay.batch=010", "model.encoder_kernels=[4, 4, 4, 04]"])
+    assert cfg.replay.batch == 10 and cfg.model.encoder_kernels[-1] == 4
+    with pytest.raises(ConfigError, match="'replay.batch' expects int, got '1:30'"):
+        load_config("test", ["replay.batch=1:30"])
+
+
+@pytest.mark.parametrize("override,value", [
+    ("replay.capacity=2e6", 2_000_000),  # as the design table writes it
+    ("replay.capacity=2.0e+6", 2_000_000),
+    ("replay.capacity=+3000", 3000),
+    ("replay.capacity=1_000_000", 1_000_000),
+])
+def test_whole_numbers_in_exponent_notation_are_ints(override, value):
+    """``2e6`` (no dot) is a string to YAML: a float key took it, an int key refused it."""
+    assert load_config("test", [override]).replay.capacity == value
+
+
+@pytest.mark.parametrize("override,match", [
+    ("replay.capacity=2.5e0", "'replay.capacity' expects int, got 2.5"),
+    ("replay.capacity=1e400", "'replay.capacity' expects int, got '1e400'"),
+    ("replay.capacity=nan", "'replay.capacity' expects int, got 'nan'"),
+    ("optim.grad_clip=1" + "0" * 400, "'optim.grad_clip' expects float, got 1000"),
+])
+def test_numbers_an_int_or_float_key_cannot_hold_are_config_errors(override, match):
+    """A float key given an int past float's range raised OverflowError (a traceback)."""
+    with pytest.raises(ConfigError, match=match):
+        load_config("test", [override])

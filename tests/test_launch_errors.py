@@ -33,7 +33,11 @@ CASES = [
     (["--strategy", "cpa", "--config", "nope"], "unknown config 'nope'"),
     (["--strategy", "cpa", "--steps", "0"], "--steps must be a positive"),
     (["--strategy", "cpa", "--steps", "-5"], "--steps must be a positive"),
-    (["--strategy", "cpa", "--config", "test", "--steps", "100"], "must exceed the prefill"),
+    (["--strategy", "cpa", "--config", "test", "--steps", "100"],
+     "--steps 100 must be at least 510: the prefill of 500 env steps"),
+    # past the prefill but short of one train_every: the run ended with no update at all
+    (["--strategy", "cpa", "--config", "test", "--steps", "505"],
+     r"--steps 505 must be at least 510: .* and one run.train_every \(10\), for the learner"),
     (["--strategy", "cpa", "--address", "127.0.0.1:PORT"], "no Ray cluster at"),
     (["--strategy", "cpa", "--address", "nonsense"], "is not host:port"),
     (["--strategy", "cpa", "--seed", "-1"], r"--seed must be an integer in \[0, 2\*\*32\)"),

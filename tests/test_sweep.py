@@ -236,7 +236,7 @@ def run_cli(*args, env=None, **kw):
 @pytest.mark.parametrize("args, message", [
     (["--strategies", "nr,bogus"], "unknown strategy 'bogus'"),
     (["--steps", "0"], "--steps must be positive"),
-    (["--steps", "500"], "--steps 500 must exceed the prefill of 500 env steps"),
+    (["--steps", "500"], "--steps 500 must be at least 510: the prefill of 500 env steps"),
     (["--seeds", "0"], "--seeds must be at least 1"),
     (["--first-seed", "-1"], "seeds must be in [0, 2**32) (--first-seed and --seeds), got -1"),
     (["--first-seed", str(2**32 - 1), "--seeds", "2"], f"got {2**32}"),

@@ -301,6 +301,15 @@ def _connect(address: str | None, cfg) -> bool:
         except Exception as exc:  # ConnectionError and friends
             raise UsageError(f"could not connect to the Ray cluster at {address!r}: "
                              f"{' '.join(str(exc).split())[:300]}") from None
+        if (cfg.run.precision == "fp16" and cfg.run.device != "cuda"
+                and not ray.cluster_resources().get("GPU")):
+            # run.device auto places the learner by the GPUs there now: on a CPU, which has no
+            # fp16 path (the learner failed in its constructor, after every actor started)
+            ray.shutdown()
+            raise UsageError(f"run.precision is fp16, but the Ray cluster at {address!r} has no "
+                             "GPU now, so run.device auto puts the learner on a CPU, which "
+                             "cannot run fp16; use run.precision auto, bf16 or fp32, or "
+                             "run.device=cuda for a cluster that starts GPU nodes on demand")
         return False
     if cfg.run.device == "cuda" or cfg.run.precision == "fp16":
         import torch

@@ -441,3 +441,31 @@ def test_a_run_that_fails_once_started_prints_one_line_and_exits_1(clean_env, ca
     assert err.splitlines() == ["error: env actor 0 failed: OSError: disk full (continue with "
                                 "--resume)"], err
     launch._lock_run_dir({"run_dir": run, "resume": True}).close()  # the failed launch let go
+
+
+@pytest.mark.parametrize("resources,device,refused", [
+    ({"CPU": 8.0}, "auto", True), ({"CPU": 8.0, "GPU": 1.0}, "auto", False),
+    ({"CPU": 8.0}, "cuda", False),  # an autoscaling cluster starts its GPU nodes on demand
+])
+def test_fp16_on_a_cluster_without_gpus_is_refused_after_connecting(monkeypatch, resources,
+                                                                    device, refused):
+    """run.device auto puts the learner on a CPU when the cluster has no GPU: with fp16 it
+    failed in its constructor once every actor had started (exit 1); now one line, exit 2,
+    and the connection is closed again."""
+    import ray
+
+    from mtd.config import load_config
+
+    calls = []
+    monkeypatch.setattr(ray, "init", lambda **kw: calls.append(("init", kw)))
+    monkeypatch.setattr(ray, "cluster_resources", lambda: resources)
+    monkeypatch.setattr(ray, "shutdown", lambda: calls.append(("shutdown", {})))
+    cfg = load_config("test", ["run.precision=fp16", f"run.device={device}"])
+    if refused:
+        with pytest.raises(launch.UsageError, match="run.precision is fp16, but the Ray "
+                           "cluster at '10.0.0.1:6379' has no GPU now"):
+            launch._connect("10.0.0.1:6379", cfg)
+        assert [c[0] for c in calls] == ["init", "shutdown"]
+    else:
+        assert launch._connect("10.0.0.1:6379", cfg) is False
+        assert [c[0] for c in calls] == ["init"]

@@ -27,8 +27,7 @@ from pathlib import Path
 
 from mtd import runlog
 from mtd.config import (ConfigError, apply_overrides, config_from_dict, load_config,
-                        steps_problem,
-                        same_config)
+                        same_config, steps_problem)
 
 EXIT_USAGE = 2
 EXIT_FAILED = 1

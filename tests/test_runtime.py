@@ -384,6 +384,28 @@ def test_faults_env_actor_shard_and_learner(cluster, tmp_path):
     assert summary["env_steps"] >= steps
 
 
+def test_a_budget_spent_before_any_episode_ends_stops_the_run_and_says_why(cluster,
+                                                                            tmp_path):
+    """The launch accepts any budget of at least prefill + one train_every: 40 steps here
+    (no prefill) over 4 envs of 1000-step episodes, ~10 steps an env, where no Crafter
+    episode can end, so replay never holds data and the learner waited for it forever (the
+    run hung). Once every env actor has returned with replay empty, the driver stops the run
+    and says why, with a summary."""
+    from mtd.runtime.driver import RunError
+
+    cfg = tiny_cfg("replay.prefill=0")
+    run_dir = tmp_path / "run"
+    thread, out = _run_in_thread(cfg, 40, run_dir)
+    thread.join(timeout=300)
+    assert not thread.is_alive()
+    error = out.get("error")
+    assert isinstance(error, RunError) and "no episode finished within the budget" in \
+        str(error), error
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert not summary["finished"] and summary["updates"] == 0
+    assert summary["env_steps"] >= 40 and summary["episodes"] == 0
+
+
 def test_an_env_actor_error_stops_the_run_and_says_why(cluster, tmp_path):
     """A shard that cannot write (its directory replaced by a file, as a full or read-only
     disk would) fails the env actors' adds: Ray retries only dead actors, so the driver stops

@@ -78,6 +78,14 @@ def read_state(run_dir: Path) -> dict:
     return {"env_steps": int(state.get("env_steps", 0)), "updates": int(state.get("updates", 0))}
 
 
+def _no_episode(run) -> bool:
+    """Whether replay holds no episode in any shard (a shard that does not answer: False)."""
+    try:
+        return sum(s["episodes"] for s in ray.get([sh.size.remote() for sh in run.shards])) == 0
+    except Exception:
+        return False
+
+
 def _learner_updates(run_dir: Path) -> int:
     state = runlog._read_json(Path(run_dir) / runlog.CHECKPOINT_DIR / "learner.json") or {}
     return int(state.get("updates", 0))
@@ -287,10 +295,23 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
                             failure = f"env actor {env_of[ref]} failed: {_first_line(exc)}"
                             log(f"\nstopping: {failure}")
                             ray.get(run.coordinator.stop.remote())
+                if ended and not watching and failure is None and _no_episode(run):
+                    # every env actor spent its share of the budget and returned, and no
+                    # episode finished (their sends are done by then): the learner would wait
+                    # for replay data forever, and the run with it
+                    failure = ("no episode finished within the budget: every env actor took "
+                               "its steps first; raise --steps above env.length times the "
+                               "envs (run.num_env_actors x run.envs_per_actor), or lower "
+                               "env.length")
+                    log(f"\nstopping: {failure}")
+                    ray.get(run.coordinator.stop.remote())
                 status = ray.get(run.coordinator.status.remote())
                 lines = record(ray.get(run.coordinator.drain_episodes.remote()))
+                # against the learner's update count, as design section 8 defines the lag and
+                # the learner's own lag of replayed rows does (until the twentieth session the
+                # last published weights' version: up to run.broadcast_every - 1 too low)
                 lags = policy_lags([line.get("policy_version", 0) for line in lines],
-                                   status["version"])
+                                   status["updates"])
                 lag[0] += float(lags.sum())
                 lag[1] += len(lags)
                 now = time.perf_counter()

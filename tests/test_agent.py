@@ -566,6 +566,26 @@ def test_a_checkpoint_with_a_valid_checksum_but_wrong_contents_is_refused_whole(
         "stray-moment": (lambda d: d["optim"]["actor"].update({"999": {}}),
                          "optimiser 'actor' has state for parameter '999'"),
         "no-updates": (lambda d: d["meta"].pop("updates"), "malformed: .*'updates'"),
+        # (a review's crafted files: each changed the agent before failing, or loaded)
+        "act-rng-size": (lambda d: d["rng"].__setitem__("act", np.zeros(10, np.uint8)),
+                         r"random state 'act' has shape \(10,\), a generator's state has"),
+        "train-rng-size": (lambda d: d["rng"].__setitem__("train", np.zeros(20, np.uint8)),
+                           r"random state 'train' has shape \(20,\)"),
+        "torch-rng-dtype": (lambda d: d["rng"].__setitem__(
+            "torch", d["rng"]["torch"].astype(np.float32)),
+            "random state 'torch' is float32, not uint8"),
+        "numpy-rng-keys": (lambda d: d["rng"]["numpy"].__setitem__(
+            "keys", d["rng"]["numpy"]["keys"][:5]), "NumPy random state is not an MT19937"),
+        "moment-str": (lambda d: d["optim"]["model"][i].__setitem__("exp_avg", "x"),
+                       rf"optimiser 'model' state 'exp_avg' of parameter {i} is str, not "
+                       "float32"),
+        "no-second-moment": (lambda d: d["optim"]["critic"]["0"].pop("exp_avg_sq"),
+                             r"optimiser 'critic' state of parameter 0 holds \['exp_avg', "
+                             r"'step'\], not \['step', 'exp_avg', 'exp_avg_sq'\]"),
+        "param-int64": (lambda d: d["params"].__setitem__(key, d["params"][key].astype(
+            np.int64)), f"tensor {re.escape(repr(key))} is int64, not float32"),
+        "param-complex": (lambda d: d["params"].__setitem__(key, d["params"][key].astype(
+            np.complex64)), f"tensor {re.escape(repr(key))} is complex64, not float32"),
     }
     target = _agent(seed=5)
     before = _params_of(target)
@@ -727,6 +747,35 @@ def test_get_and_set_weights():
         other.set_weights({k: v for k, v in w.items() if not k.startswith("actor.")})
     import pickle
     assert pickle.loads(pickle.dumps(w)).keys() == w.keys()  # crosses process boundaries
+
+
+def test_set_weights_refuses_non_float_weights_and_versions_before_copying():
+    """Int, bool and string arrays of the right shape were cast to float32 silently (or, a
+    string last, failed after the other tensors were overwritten), and a policy kept weights
+    whose ``_version`` then failed to parse: all refused before a tensor changes."""
+    from mtd.model import Policy
+
+    agent = _agent()
+    w = agent.get_weights()
+    last = list(k for k in w if k != "_version")[-1]
+    policy = Policy(agent.cfg, K, A, IMG)
+    for target in (agent, policy):
+        before = {k: v.clone() for k, v in target.state_keys().items()} \
+            if target is policy else {k: v.copy() for k, v in agent.get_weights().items()}
+        for dtype in (np.int64, np.bool_, np.str_):
+            bad = dict(w)
+            bad[last] = w[last].astype(dtype)
+            with pytest.raises(ValueError, match=f"weight {last!r} is .*, not a float array"):
+                target.set_weights(bad)
+        bad = {**w, "_version": np.array([1, 2])}
+        with pytest.raises(ValueError, match="_version must be one integer"):
+            policy.set_weights(bad)
+        after = {k: v.clone() for k, v in target.state_keys().items()} \
+            if target is policy else agent.get_weights()
+        assert all(np.array_equal(np.asarray(before[k]), np.asarray(after[k])) for k in before)
+    assert policy.version == -1
+    policy.set_weights(w)
+    assert policy.version == int(w["_version"])
 
 
 def test_agent_rejects_bad_arguments():

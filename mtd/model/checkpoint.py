@@ -135,10 +135,11 @@ def _check_meta(path: Path, data: Any, want: dict[str, Any]) -> None:
 
 
 def _layout(modules: dict[str, torch.nn.Module], optimized: dict[str, torch.nn.Module]):
-    """``(params, optim)``: the shape of every stored tensor of ``modules``, and per optimiser
-    the shapes of its parameters in their order (as the optimiser numbers them)."""
-    params = {f"{p}.{k}": tuple(v.shape) for p, mod in modules.items()
-              for k, v in mod.state_dict().items()}
+    """``(params, optim)``: the shape and NumPy dtype name of every stored tensor of
+    ``modules``, and per optimiser the shapes of its parameters in their order (as the
+    optimiser numbers them)."""
+    params = {f"{p}.{k}": (tuple(v.shape), str(v.dtype).removeprefix("torch."))
+              for p, mod in modules.items() for k, v in mod.state_dict().items()}
     optim = {name: [tuple(q.shape) for q in mod.parameters()] for name, mod in optimized.items()}
     return params, optim
 
@@ -176,12 +177,10 @@ def _check(path: Path, data: Any, meta: dict, layout, scalers=()) -> None:
         raise ValueError(f"{where}: its update count is {updates!r}, not a count")
     want, optim_shapes = layout
     params = data["params"]
-    for key, shape in want.items():
+    for key, (shape, dtype) in want.items():
         if key not in params:
             raise ValueError(f"{where} lacks tensor {key!r}")
-        if tuple(params[key].shape) != shape:
-            raise ValueError(f"{where}: tensor {key!r} has shape {tuple(params[key].shape)}, "
-                             f"the agent needs {shape}")
+        _array(where, f"tensor {key!r}", params[key], dtype, shape, "the agent needs")
     extra = sorted(set(params) - set(want))
     if extra:
         raise ValueError(f"{where} has tensor(s) the agent lacks: {extra[:5]}")
@@ -191,19 +190,49 @@ def _check(path: Path, data: Any, meta: dict, layout, scalers=()) -> None:
             if not 0 <= idx < len(shapes):
                 raise ValueError(f"{where}: optimiser {name!r} has state for parameter {i!r}, "
                                  f"but it has parameters 0 to {len(shapes) - 1}")
+            if not isinstance(state, dict) or set(state) != set(_ADAM_STATE):
+                raise ValueError(f"{where}: optimiser {name!r} state of parameter {idx} holds "
+                                 f"{sorted(state) if isinstance(state, dict) else state!r}, "
+                                 f"not {list(_ADAM_STATE)}")
             for key, value in state.items():
-                if np.ndim(value) and tuple(value.shape) != shapes[idx]:
-                    raise ValueError(f"{where}: optimiser {name!r} state {key!r} of parameter "
-                                     f"{idx} has shape {tuple(value.shape)}, the parameter "
-                                     f"{shapes[idx]}")
+                what = f"optimiser {name!r} state {key!r} of parameter {idx}"
+                _array(where, what, value, "float32", () if key == "step" else shapes[idx],
+                       "the parameter has" if key != "step" else "a step count needs")
     rng = data["rng"]
+    size = torch.get_rng_state().numel()  # a CPU generator's state (train: CUDA's too)
     for key in _RNG_KEYS:
-        rng[key]
-    for key in _NUMPY_RNG_KEYS:
-        rng["numpy"][key]
+        value = rng[key]
+        _array(where, f"random state {key!r}", value, "uint8", None, "")
+        sizes = (size, _CUDA_STATE_SIZE) if key == "train" else (size,)
+        if value.ndim != 1 or value.size not in sizes:
+            raise ValueError(f"{where}: random state {key!r} has shape {value.shape}, a "
+                             f"generator's state has {' or '.join(map(str, sizes))} bytes")
+    n = rng["numpy"]
+    ok = (n["name"] == "MT19937" and isinstance(n["keys"], np.ndarray)
+          and n["keys"].dtype == np.uint32 and n["keys"].shape == (624,)
+          and isinstance(n["pos"], int) and 0 <= n["pos"] <= 624
+          and n["has_gauss"] in (0, 1) and isinstance(n["cached"], (int, float)))
+    if not ok:
+        raise ValueError(f"{where}: its NumPy random state is not an MT19937 state")
     if scalers and "scaler" in data:
         for key in scalers:
-            data["scaler"][key]
+            if not all(isinstance(v, (int, float)) for v in data["scaler"][key].values()):
+                raise ValueError(f"{where}: loss scaler {key!r} holds non-numbers")
+
+
+_ADAM_STATE = ("step", "exp_avg", "exp_avg_sq")
+_CUDA_STATE_SIZE = 16  # a CUDA (Philox) generator's state: seed and offset
+
+
+def _array(where: str, what: str, value, dtype: str, shape, need: str) -> None:
+    """``value`` must be a NumPy array of ``dtype`` (and ``shape`` unless None): a file with
+    a valid checksum but other contents is refused before :func:`load` changes anything."""
+    if not isinstance(value, np.ndarray) or value.dtype != np.dtype(dtype):
+        got = value.dtype if isinstance(value, np.ndarray) else type(value).__name__
+        raise ValueError(f"{where}: {what} is {got}, not {dtype}")
+    if shape is not None and tuple(value.shape) != tuple(shape):
+        raise ValueError(f"{where}: {what} has shape {tuple(value.shape)}, {need} "
+                         f"{tuple(shape)}")
 
 
 def _checked(path: Path, data: Any, meta: dict, layout, scalers=()) -> None:

@@ -141,9 +141,10 @@ class Policy:
 
     def set_weights(self, weights: Mapping[str, np.ndarray]) -> None:
         """Loads actor-side weights (from ``Agent.get_weights``); sets :attr:`version`."""
+        version = weights_version(weights)  # checked before anything is copied
         load_actor_side(self.state_keys(), weights)
-        if VERSION_KEY in weights:
-            self.version = int(np.asarray(weights[VERSION_KEY]))
+        if version is not None:
+            self.version = version
 
     def __call__(self, obs: Mapping[str, np.ndarray], state: dict | None,
                  greedy: bool = False) -> tuple[np.ndarray, dict]:
@@ -170,8 +171,21 @@ def store_products_in(precision: Precision, *modules: nn.Module) -> None:
     set_conv_memory_format(precision.memory_format, *modules)
 
 
+def weights_version(weights: Mapping[str, np.ndarray]) -> int | None:
+    """The update count ``weights`` carry (``_version``), or None; a version that is not one
+    integer is a ValueError."""
+    if VERSION_KEY not in weights:
+        return None
+    v = np.asarray(weights[VERSION_KEY])
+    if v.ndim != 0 or v.dtype.kind not in "iu":
+        raise ValueError(f"weights' {VERSION_KEY} must be one integer, got {v.dtype} of shape "
+                         f"{v.shape}")
+    return int(v)
+
+
 def load_actor_side(target: dict[str, torch.Tensor], weights: Mapping[str, np.ndarray]) -> None:
-    """Copies ``weights`` into the tensors of ``target`` (same names and shapes), in place."""
+    """Copies ``weights`` into the tensors of ``target`` (same names and shapes, float
+    arrays), in place; anything else is a ValueError before a tensor changes."""
     missing = sorted(set(target) - set(weights))
     if missing:
         raise ValueError(f"weights lack {len(missing)} actor-side tensor(s), e.g. {missing[:3]}")
@@ -183,6 +197,8 @@ def load_actor_side(target: dict[str, torch.Tensor], weights: Mapping[str, np.nd
         if tuple(src.shape) != tuple(dst.shape):
             raise ValueError(f"weight {key!r} has shape {tuple(src.shape)}, the policy needs "
                              f"{tuple(dst.shape)} (different model config?)")
+        if src.dtype.kind != "f":  # ints, bools, strings: the float32 cast took them silently
+            raise ValueError(f"weight {key!r} is {src.dtype}, not a float array")
     with torch.no_grad():
         for key, dst in target.items():
             dst.copy_(torch.from_numpy(np.array(weights[key], dtype=np.float32)))  # to dst.dtype

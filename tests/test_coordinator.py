@@ -72,6 +72,13 @@ def test_a_restored_learner_replaces_the_dead_learners_weights():
         assert await asyncio.wait_for(same_epoch, timeout=5) == [45, ["next"], second]
         assert await c.latest(60, timeout=0, have_epoch=second) is None
         assert c.status()["updates"] == 40
+        # the dead learner's last publish, arriving late, carries its own epoch: dropped (it
+        # was stamped with the new epoch and shadowed the restored weights up to version 60)
+        await c.publish(60, ["late, from the killed learner"], first)
+        assert await c.latest(45, timeout=0, have_epoch=second) is None
+        await c.publish(50, ["restored, later"], second)
+        assert await c.latest(45, timeout=0, have_epoch=second) == [50, ["restored, later"],
+                                                                      second]
         return True
 
     assert asyncio.run(scenario())

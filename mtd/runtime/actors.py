@@ -407,7 +407,7 @@ class Learner:
 
     def publish(self) -> None:
         ref = ray.put(encode(self.agent.get_weights()))
-        self.coordinator.publish.remote(self.agent.updates, [ref])
+        self.coordinator.publish.remote(self.agent.updates, [ref], self.epoch)
 
     def checkpoint(self) -> None:
         self.agent.save(self.ckpt_dir / CHECKPOINT)

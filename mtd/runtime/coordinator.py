@@ -116,7 +116,13 @@ class Coordinator:
         self._published.set()
         self._published = asyncio.Event()
 
-    async def publish(self, version: int, weights: list) -> None:
+    async def publish(self, version: int, weights: list, epoch: int | None = None) -> None:
+        """New weights at ``version`` from the learner of ``epoch`` (what :meth:`restore`
+        returned it; None: the current one). A dead learner's publish that arrives after its
+        successor's restore is dropped: stamped with the new epoch it would shadow the
+        restored learner's weights until their versions passed it."""
+        if epoch is not None and epoch != self._epoch:
+            return
         if version >= self._version:
             self._version, self._weights = int(version), weights
             self._weights_epoch = self._epoch

@@ -215,9 +215,13 @@ _EXT_ARRAY = 1
 
 def _default(obj):
     if isinstance(obj, np.ndarray):
+        if isinstance(obj, np.ma.MaskedArray):  # tobytes() drops the mask
+            raise TypeError("masked arrays cannot be encoded (their mask would be lost)")
         arr = obj if obj.flags.c_contiguous else obj.copy(order="C")  # keeps 0-d arrays 0-d
         if arr.dtype.hasobject:
             raise TypeError("object arrays cannot be encoded")
+        if arr.dtype.names is not None:  # dtype.str drops the field names: |V12 comes back
+            raise TypeError(f"structured arrays cannot be encoded (fields {arr.dtype.names})")
         meta = msgpack.packb([arr.dtype.str, list(arr.shape)])
         return msgpack.ExtType(_EXT_ARRAY, meta + arr.tobytes())
     if isinstance(obj, np.generic):
@@ -263,7 +267,12 @@ def _array_bytes(obj) -> int:
 
 
 def _check_keys(obj, where: str) -> None:
-    """Refuses what :func:`decode` would refuse: map keys other than strings."""
+    """Refuses what :func:`decode` would refuse: map keys other than strings, and msgpack
+    ext values of our own making (msgpack packs them as they are; decode knows only its
+    arrays')."""
+    if isinstance(obj, msgpack.ExtType):
+        raise TypeError(f"cannot encode {where}: a msgpack ExtType (code {obj.code}); only "
+                        "NumPy arrays become ext values")
     if isinstance(obj, Mapping):
         for key, value in obj.items():
             if not isinstance(key, str):

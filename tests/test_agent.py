@@ -432,10 +432,10 @@ def test_a_checkpoint_from_the_other_device_type_reseeds_the_training_generator(
     data = records.decode((tmp_path / "agent.mtd").read_bytes())
     data["rng"]["train"] = np.arange(16, dtype=np.uint8)  # a CUDA generator's state
     (tmp_path / "cuda.mtd").write_bytes(records.encode(data))
-    other = _agent(seed=3)
+    other = _agent(seed=7)  # the checkpoint's seed, 3, is the run's: reseeded from it
     with pytest.warns(RuntimeWarning, match="saved on another device type"):
         other.load(tmp_path / "cuda.mtd")
-    assert other.updates == 1 and _same_params(a, other)
+    assert other.updates == 1 and _same_params(a, other) and other.seed == 3
     want = torch.Generator("cpu").manual_seed(3 + TRAIN_SEED_OFFSET + 1).get_state()
     assert torch.equal(other.generator.get_state(), want)
 
@@ -566,6 +566,7 @@ def test_a_checkpoint_with_a_valid_checksum_but_wrong_contents_is_refused_whole(
         "stray-moment": (lambda d: d["optim"]["actor"].update({"999": {}}),
                          "optimiser 'actor' has state for parameter '999'"),
         "no-updates": (lambda d: d["meta"].pop("updates"), "malformed: .*'updates'"),
+        "bad-seed": (lambda d: d["meta"].__setitem__("seed", "x"), "its seed is 'x', not a"),
         # (a review's crafted files: each changed the agent before failing, or loaded)
         "act-rng-size": (lambda d: d["rng"].__setitem__("act", np.zeros(10, np.uint8)),
                          r"random state 'act' has shape \(10,\), a generator's state has"),

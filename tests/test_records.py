@@ -131,6 +131,11 @@ def test_codec_refuses_object_arrays():
     ({"a": [1, {b"k": 2}]}, r"record\['a'\]\[1\]: map key b'k'"),
     ({1.5: 2}, "map key 1.5 is a float"),
     ([np.zeros(2)], "cannot encode a list"),
+    # encoded, but came back otherwise (a review's round trips): the fields' names and the
+    # mask were lost, and decode refused its own encoding of an ExtType
+    ({"a": np.zeros(2, [("x", "<i4"), ("y", "<f8")])}, r"structured arrays .*\('x', 'y'\)"),
+    ({"a": np.ma.masked_array([1, 2], mask=[0, 1])}, "masked arrays cannot be encoded"),
+    ({"a": [msgpack.ExtType(5, b"x")]}, r"record\['a'\]\[0\]: a msgpack ExtType \(code 5\)"),
 ])
 def test_codec_refuses_what_decode_would_not_read(bad, match):
     """Only dicts with string keys are encoded: decode's strict map keys would call any other

@@ -175,6 +175,9 @@ def _check(path: Path, data: Any, meta: dict, layout, scalers=()) -> None:
     updates = data["meta"]["updates"]
     if isinstance(updates, bool) or not isinstance(updates, int) or updates < 0:
         raise ValueError(f"{where}: its update count is {updates!r}, not a count")
+    seed = data["meta"]["seed"]
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"{where}: its seed is {seed!r}, not a seed")
     want, optim_shapes = layout
     params = data["params"]
     for key, (shape, dtype) in want.items():
@@ -300,7 +303,7 @@ def load(agent: "Agent", path) -> None:
         from mtd.model.agent import TRAIN_SEED_OFFSET
 
         updates = int(data["meta"]["updates"])
-        agent.generator.manual_seed(agent.seed + TRAIN_SEED_OFFSET + updates)
+        agent.generator.manual_seed(int(data["meta"]["seed"]) + TRAIN_SEED_OFFSET + updates)
         warnings.warn(f"{path}: its training generator was saved on another device type "
                       f"than this agent's ({agent.device.type}); reseeded from the seed and "
                       "update count, so the run goes on but not bit for bit", RuntimeWarning,
@@ -313,3 +316,4 @@ def load(agent: "Agent", path) -> None:
         for i, state in enumerate(rng["cuda"][:torch.cuda.device_count()]):
             torch.cuda.set_rng_state(_tensor(state), i)
     agent.updates = int(data["meta"]["updates"])
+    agent.seed = int(data["meta"]["seed"])  # the run's, as the RNG states restored are

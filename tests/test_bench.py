@@ -174,3 +174,13 @@ def test_peer_check_finds_a_network_the_updates_left_alone():
                 p.add_(1e-4)  # an Adam step's size
         peer.actor.bias.sub_(1e-4 - 1e-10)  # as weight decay alone would move it
     assert peer.unmoved(snap) == ["actor"]
+
+
+def test_learner_speedups_use_only_the_rounds_both_paths_ran():
+    """With --fp32-repeats below --repeats the fast path's extra rounds ran alone, under
+    another load: the medians and minima took them (2.29x by medians against 2.15x by pairs
+    in one documented run); every ratio now comes from the paired rounds."""
+    from mtd.bench.learner import _speedup
+
+    line = _speedup([4.0, 4.0], [1.0, 2.0, 0.1])  # the third fast round ran alone
+    assert line == "2.67x (medians), 4.00x (minima), 2.67x (median of 2 interleaved pairs)"

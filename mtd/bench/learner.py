@@ -99,7 +99,11 @@ def _table(results: dict[str, list[float]], load0: float) -> str:
 
 
 def _speedup(slow: list[float], fast: list[float]) -> str:
-    """How much faster ``fast`` ran than ``slow`` (interleaved timings of :func:`_time`)."""
+    """How much faster ``fast`` ran than ``slow`` (interleaved timings of :func:`_time`), over
+    the rounds both ran: with ``--fp32-repeats`` below ``--repeats`` the fast path's extra
+    rounds ran alone, under another load, and are left out of every ratio."""
+    n = min(len(slow), len(fast))
+    slow, fast = slow[:n], fast[:n]
     pairs = [x / y for x, y in zip(slow, fast)]
     return (f"{statistics.median(slow) / statistics.median(fast):.2f}x (medians), "
             f"{min(slow) / min(fast):.2f}x (minima), {statistics.median(pairs):.2f}x "

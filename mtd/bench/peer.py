@@ -204,6 +204,9 @@ def _counted_flops(agent, batch) -> float:
     return float(counter.get_total_flops())
 
 
+COMPILE_WARMUP = 3  # untimed updates of a compiled peer: the first two compile
+
+
 def main(argv: list[str] | None = None) -> int:
     p = bench_parser("peer", __doc__)
     p.add_argument("--repeats", type=int, default=3, help="timed updates per agent (median)")
@@ -273,7 +276,12 @@ def main(argv: list[str] | None = None) -> int:
     before = {name: agent.snapshot() for name, agent in agents.items()
               if isinstance(agent, PeerAgent)}
     load0 = os.getloadavg()[0]
-    results = _time(agents, batch, {name: args.repeats for name in agents}, args.warmup)
+    # a compiled peer recompiles in its second update too (62 s against 7-9 s afterwards,
+    # docs/benchmarks.md): with --peer-compile at least 3 updates run untimed
+    warmup = max(args.warmup, COMPILE_WARMUP) if args.peer_compile else args.warmup
+    if warmup != args.warmup:
+        print(f"--peer-compile: {warmup} untimed updates per agent (recompilations)")
+    results = _time(agents, batch, {name: args.repeats for name in agents}, warmup)
     for name, snapshot in before.items():  # a timed update that trains less would flatter it
         stuck = agents[name].unmoved(snapshot)
         if stuck:

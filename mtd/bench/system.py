@@ -6,11 +6,14 @@ Prints, each in the same run as its baseline:
    episodes streamed into persisted replay shards) on an embedded Ray, against the sum over the
    same number of processes of plain ``crafter.Env`` speed measured right before and right
    after it (the fleet against their mean; target >= 80 %).
-2. **Acting speed per env actor core**: env steps/s of one env actor's loop (its envs batched
-   through one policy call per step, one torch thread) at the laptop and paper model sizes,
-   with the env-only speed of the same loop beside it (target at paper size: >= 400 steps/s).
+2. **Acting speed per env actor core**: env steps/s of an env actor's collector (its envs
+   batched through one policy call per step, one torch thread; ``Collector.step`` in this
+   process, one sample: the actor's coordinator round trips and episode sends are in the run
+   of 3, not here) at the laptop and paper model sizes, with the env-only speed of the same
+   loop beside it (target at paper size: >= 400 steps/s).
 3. **A short real run** (``--run-config``, default ``test``): learner updates/s, the fraction of
-   its time the learner waited on data after prefill, the achieved train ratio against the
+   its time the learner waited on data (from its first ``acquire_updates``, the prefill's wait
+   included: an upper bound on the wait after it), the achieved train ratio against the
    target, and the mean policy lag of its episodes (how many updates old the weights an
    episode was collected with were when it finished; ``summary.json``'s ``policy_lag_mean``,
    over episodes collected with learned weights: none in a run too short to have any).

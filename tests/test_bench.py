@@ -183,4 +183,4 @@ def test_learner_speedups_use_only_the_rounds_both_paths_ran():
     from mtd.bench.learner import _speedup
 
     line = _speedup([4.0, 4.0], [1.0, 2.0, 0.1])  # the third fast round ran alone
-    assert line == "2.67x (medians), 4.00x (minima), 2.67x (median of 2 interleaved pairs)"
+    assert line == "2.67x (medians), 4.00x (minima), 3.00x (median of 2 interleaved pairs)"

@@ -1,7 +1,8 @@
 """Learning proof: MT-Dreamer learns the tiny multi-task world in a few CPU minutes.
 
 The Ray-free loop (:func:`mtd.loop.train`) with ``configs/tiny.yaml`` (``configs/test.yaml``'s
-model on :class:`mtd.envs.TinyMultiTask`: 4 "touch object j" tasks in a 3 x 3 room, 10-step
+sizes, one convolution layer fewer each way for 32 x 32 images, on
+:class:`mtd.envs.TinyMultiTask`: 4 "touch object j" tasks in a 3 x 3 room, 10-step
 episodes), fixed seed. The trained policy's assigned-task success (mean over tasks of the
 Assigned rates of :mod:`mtd.metrics`) must be at least twice a random policy's and at least
 30 points above it, both measured here on the same evaluation episodes.
@@ -10,7 +11,7 @@ In this room a task-blind fixed path (up, left, right, right, down, down, left, 
 all four corner objects in 8 of the 10 steps and scores 100 % on that metric, since a task is
 only reassigned once completed. So the test also shows that the policy acts on its task
 input: fed the one-hot of another task (rotated by one), the trained policy must do at least
-30 points worse (measured 2026-12-13 18:53: 82.7 % with the true label, 22.7 % rotated,
+30 points worse (measured 2026-12-14 22:53: 84.5 % with the true label, 11.7 % rotated,
 random 30.0 %; docs/model.md).
 """
 

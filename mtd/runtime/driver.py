@@ -295,7 +295,9 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
                             failure = f"env actor {env_of[ref]} failed: {_first_line(exc)}"
                             log(f"\nstopping: {failure}")
                             ray.get(run.coordinator.stop.remote())
-                if ended and not watching and failure is None and _no_episode(run):
+                if (ended and not watching and failure is None
+                        and not ray.get(run.coordinator.status.remote())["stopped"]
+                        and _no_episode(run)):  # (a stop, e.g. Ctrl-C, also ends the actors)
                     # every env actor spent its share of the budget and returned, and no
                     # episode finished (their sends are done by then): the learner would wait
                     # for replay data forever, and the run with it

@@ -242,8 +242,7 @@ def prepare(args: argparse.Namespace) -> dict:
         if runlog.is_run_dir(run_dir):
             raise UsageError(f"--logdir {str(run_dir)!r} already holds a run; continue it with "
                              f"--resume {run_dir} or pick another directory")
-        blocker = next((d for d in (run_dir, *run_dir.parents)
-                        if d.exists() and not d.is_dir()), None)
+        blocker = runlog.file_in_the_way(run_dir)
         if blocker is not None:
             raise UsageError(f"--logdir {str(run_dir)!r}: {str(blocker)!r} is a file, not a "
                              "directory; pick another directory")

@@ -448,6 +448,13 @@ def is_run_dir(path: str | os.PathLike) -> bool:
     return (Path(path) / RUN_INFO).is_file()
 
 
+def file_in_the_way(path: str | os.PathLike) -> Path | None:
+    """The file (not a directory) at ``path`` or at a folder above it, which would keep a run
+    directory from being made there; None when there is none."""
+    path = Path(path)
+    return next((d for d in (path, *path.parents) if d.exists() and not d.is_dir()), None)
+
+
 def _score_block(lines: list[dict], task_names: Sequence[str]) -> dict:
     if not lines:
         return {"episodes": 0, "overall_score": None, "assigned_score": None,

@@ -287,10 +287,10 @@ def run_sweep(strategies: Sequence[str] | str, seeds: int | Sequence[int], steps
     asked_config = config_to_dict(cfg)
     launch = list(launch_cmd) if launch_cmd else _default_launch()
     logdir = Path(logdir)
-    for d in (logdir, *logdir.parents):  # a file in the way: every run would fail to start
-        if d.exists() and not d.is_dir():
-            raise SweepError(f"--logdir {str(logdir)!r}: {str(d)!r} is a file, not a "
-                             "directory; give a directory (it is created when missing)")
+    blocker = runlog.file_in_the_way(logdir)  # every run would fail to start
+    if blocker is not None:
+        raise SweepError(f"--logdir {str(logdir)!r}: {str(blocker)!r} is a file, not a "
+                         "directory; give a directory (it is created when missing)")
     runs = plan(names, seed_list, logdir)
     for spec in runs:
         spec.state = run_state(spec, steps, str(config), asked_config)

@@ -172,12 +172,10 @@ def _check(path: Path, data: Any, meta: dict, layout, scalers=()) -> None:
     shape, the random states and (fp16) the loss scalers."""
     _check_meta(path, data, meta)
     where = f"checkpoint {str(path)!r}"
-    updates = data["meta"]["updates"]
-    if isinstance(updates, bool) or not isinstance(updates, int) or updates < 0:
-        raise ValueError(f"{where}: its update count is {updates!r}, not a count")
-    seed = data["meta"]["seed"]
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"{where}: its seed is {seed!r}, not a seed")
+    for key, name in (("updates", "update count"), ("seed", "seed")):
+        value = data["meta"][key]
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ValueError(f"{where}: its {name} is {value!r}, not a {name.split()[-1]}")
     want, optim_shapes = layout
     params = data["params"]
     for key, (shape, dtype) in want.items():

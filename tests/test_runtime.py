@@ -238,6 +238,37 @@ def test_env_actor_seeds_never_repeat_across_seeds_actors_and_resumes():
     assert all(0 <= s < 2**32 for s in flat)
 
 
+def test_shard_and_learner_seeds_differ_per_resume_restart_and_stream(tmp_path):
+    """A shard's sampling seed and the learner's batch-split seed were ``seed * 100 + i`` and
+    ``seed`` (+7919 / +31 once restarted): every --resume and every restart drew the same
+    sample indices again. Now hashed apart, and from the env actors' seeds."""
+    import numpy as np
+
+    from mtd.records import decode, encode
+    from mtd.runtime.actors import (LEARNER_STREAM, SHARD_STREAM, ShardActor, actor_seeds,
+                                    stream_seed)
+
+    keys = [(stream, seed, index, segment, nonce) for stream in (SHARD_STREAM, LEARNER_STREAM)
+            for seed in range(3) for index in range(4) for segment in range(3)
+            for nonce in (0, 5, 9)]
+    seeds = [stream_seed(*k) for k in keys]
+    env = {s for seed in range(3) for index in range(4) for segment in range(3)
+           for nonce in (0, 5, 9) for s in actor_seeds(seed, index, segment, nonce, 8)}
+    assert len(set(seeds)) == len(keys) and not env & set(seeds)
+    assert stream_seed(SHARD_STREAM, 1, 2, 0, 0) == stream_seed(SHARD_STREAM, 1, 2, 0, 0)
+    assert seeds[0] != stream_seed(SHARD_STREAM, 0, 100, 0, 0)  # seed 1 shard 0 vs seed 0 shard 100
+    # the shard actor samples with its stream: another segment, other windows from one replay
+    rng = np.random.default_rng(0)
+    episodes = [encode(random_episode(rng, max_steps=40, p_death=0)) for _ in range(6)]
+    draws = []
+    for i, segment in enumerate((0, 0, 1)):
+        shard = ShardActor(10_000, str(tmp_path / f"s{i}"), "all", 0, segment=segment)
+        for e in episodes:
+            shard.add(e)
+        draws.append(decode(shard.sample(8, 5)[0])["image"])
+    assert np.array_equal(draws[0], draws[1]) and not np.array_equal(draws[0], draws[2])
+
+
 def test_env_actors_sample_their_actions_apart():
     """Each env actor's policy copy samples with its own seed (they all had the default one,
     so with the same weights and near-uniform probabilities they took the same actions), and

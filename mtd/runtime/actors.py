@@ -56,6 +56,27 @@ def actor_seeds(seed: int, index: int, segment: int, nonce: int, envs: int) -> l
     return [int(v) for v in state.generate_state(envs + 1)]
 
 
+SHARD_STREAM, LEARNER_STREAM = 1, 2  # kept apart from the env actors' four-number tuples
+
+
+def stream_seed(stream: int, seed: int, index: int, segment: int, nonce: int) -> int:
+    """The seed of shard ``index``'s sampling (``SHARD_STREAM``) or of the learner's batch
+    split (``LEARNER_STREAM``, index 0) in a run with ``seed``, its ``segment``-th start and a
+    restart ``nonce`` (0 for a first start), hashed as :func:`actor_seeds` does. Until the
+    twenty-first session these were ``seed * 100 + i`` and ``seed``, plus 7919 and 31 after a
+    restart: every ``--resume`` and every restart of one actor drew the same sample indices
+    again, and seed 1's shard 0 was seed 0's shard 100."""
+    state = np.random.SeedSequence([int(seed), int(index), int(segment), int(nonce),
+                                    int(stream)])
+    return int(state.generate_state(1)[0])
+
+
+def _restart_nonce() -> int:
+    """0 in a first start; for an actor Ray restarted, a number no other restart draws (the
+    time in seconds modulo 1000 repeated for two restarts in one second, or 1000 s apart)."""
+    return _restarted() * (1 + int.from_bytes(os.urandom(7), "little"))
+
+
 def policy_lags(versions, version: int) -> np.ndarray:
     """Policy lag, ``version`` minus each of ``versions`` (the learner versions episodes were
     collected with), of those collected with learned weights. Left out: version 0 (the random
@@ -93,10 +114,8 @@ class EnvActor:
         self.coordinator = coordinator
         self.shards = shards
         self.max_pending = max_pending
-        # a restarted actor: new worlds, a nonce no other restart of it draws (the time in
-        # seconds modulo 1000 repeated for two restarts in one second, or 1000 s apart)
-        nonce = _restarted() * (1 + int.from_bytes(os.urandom(7), "little"))
-        *env_seeds, base = actor_seeds(seed, index, segment, nonce,
+        # a restarted actor: new worlds
+        *env_seeds, base = actor_seeds(seed, index, segment, _restart_nonce(),
                                        self.cfg.run.envs_per_actor)
         envs = [make_env(self.cfg.env, seed=s) for s in env_seeds]
         self.collector = Collector(envs, seed=base)
@@ -267,10 +286,11 @@ class ShardActor:
     shard reloads its episodes from disk."""
 
     def __init__(self, capacity: int, directory: str, strategy: str, seed: int,
-                 prioritize_ends: bool = False):
+                 prioritize_ends: bool = False, index: int = 0, segment: int = 0):
         self.strategy = parse_strategy(strategy)
         self.prioritize_ends = bool(prioritize_ends)
-        self.shard = ReplayShard(capacity, directory=directory, seed=seed + 7919 * _restarted())
+        self.shard = ReplayShard(capacity, directory=directory, seed=stream_seed(
+            SHARD_STREAM, seed, index, segment, _restart_nonce()))
 
     def add(self, data: bytes) -> int:
         """Stores one episode sent as ``mtd.records.encode(record)``; returns its id."""
@@ -323,7 +343,7 @@ class Learner:
     """
 
     def __init__(self, cfg: dict, spec: dict, run_dir: str, coordinator, shards: list,
-                 seed: int, device: str | None = None):
+                 seed: int, device: str | None = None, segment: int = 0):
         import torch
 
         from mtd.model import Agent
@@ -336,7 +356,8 @@ class Learner:
         for stale in self.ckpt_dir.glob(".*.tmp"):  # a save killed before its rename
             stale.unlink(missing_ok=True)
         self.coordinator, self.shards = coordinator, shards
-        self.rng = np.random.default_rng(seed + 31 * _restarted())
+        self.rng = np.random.default_rng(stream_seed(LEARNER_STREAM, seed, 0, segment,
+                                                     _restart_nonce()))
         self.agent = Agent(self.cfg, spec["num_tasks"], spec["num_actions"],
                            spec["image_shape"], device=device, seed=seed)
         self.restored = False

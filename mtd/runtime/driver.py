@@ -163,12 +163,13 @@ def start_actors(cfg: Config, spec: dict, strategy: str, run_dir: Path, seed: in
     shard_cls = ray.remote(num_cpus=0, scheduling_strategy="SPREAD", **RESTART)(ShardActor)
     shards = [shard_cls.options(**name(f"shard-{i}")).remote(
                   per_shard, str(run_dir / runlog.REPLAY_DIR / f"shard_{i}"), strategy,
-                  seed * 100 + i, cfg.replay.prioritize_ends)
+                  seed, cfg.replay.prioritize_ends, index=i, segment=segment)
               for i in range(r.num_shards)]
     learner_opts = learner_options(r, ray.cluster_resources())
     gpu = learner_opts["num_gpus"] > 0
     learner = ray.remote(**learner_opts)(Learner).options(**name("learner")).remote(
-        cfg_dict, spec, str(run_dir), coordinator, shards, seed, "cuda" if gpu else "cpu")
+        cfg_dict, spec, str(run_dir), coordinator, shards, seed, "cuda" if gpu else "cpu",
+        segment=segment)
     env_cls = ray.remote(num_cpus=1, scheduling_strategy="SPREAD", **RESTART)(EnvActor)
     env_actors = [env_cls.options(**name(f"env-{i}")).remote(
                       i, cfg_dict, spec, coordinator, shards, seed, segment=segment)

@@ -184,3 +184,34 @@ def test_learner_speedups_use_only_the_rounds_both_paths_ran():
 
     line = _speedup([4.0, 4.0], [1.0, 2.0, 0.1])  # the third fast round ran alone
     assert line == "2.67x (medians), 4.00x (minima), 3.00x (median of 2 interleaved pairs)"
+
+
+def test_strategies_bench_evaluates_every_run_on_the_same_worlds_apart_from_training(
+        monkeypatch, capsys):
+    """Each run was evaluated on env seeds 10_000 + seed onward (seed s and s + 1 shared all
+    but one world, seed 10 trained on seed 0's): now one set for all runs and the random
+    policy, none of them a training env's seed."""
+    from types import SimpleNamespace
+
+    import mtd.loop
+    from mtd.bench import strategies
+
+    evaluated, trained = [], []
+    scores = {"overall_score": 1.0, "assigned_score": 1.0, "assigned_rates": [1.0]}
+
+    def fake_train(cfg, strategy, steps, seed=0):
+        trained.append({seed * 1000 + i for i in range(cfg.run.envs_per_actor)})
+        return SimpleNamespace(policy=None), SimpleNamespace(scores=lambda: scores)
+
+    def fake_evaluate(cfg, policy, episodes, seed=0):
+        evaluated.append(set(range(seed, seed + episodes)))
+        return scores
+
+    monkeypatch.setattr(mtd.loop, "train", fake_train)
+    monkeypatch.setattr(mtd.loop, "evaluate", fake_evaluate)
+    assert strategies.main(["--strategies", "nr,ac", "--seeds", "12", "--eval-episodes", "50",
+                            "--steps", "10"]) == 0
+    assert len(trained) == 24 and len(evaluated) == 25  # 2 x 12 runs and the random policy
+    assert all(worlds == evaluated[0] for worlds in evaluated)
+    assert not evaluated[0] & set().union(*trained)
+    assert "ac " in capsys.readouterr().out

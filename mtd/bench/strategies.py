@@ -5,6 +5,10 @@ world (:class:`mtd.envs.TinyMultiTask`) for each strategy and seed at a fixed en
 then scores the training episodes and a set of evaluation episodes (sampled policy, fixed
 evaluation seeds) with :mod:`mtd.metrics`, and prints Overall and Assigned scores with their
 spread over seeds. Whether the paper's ordering shows up here is a finding, not a target.
+
+Every run and the random policy are evaluated on the same worlds, env seeds ``EVAL_SEED`` to
+``EVAL_SEED + eval_episodes - 1``, apart from the training worlds (:func:`mtd.loop.train`
+seeds its envs ``seed * 1000 + i``), so the strategies are compared on paired episodes.
 """
 
 from __future__ import annotations
@@ -17,6 +21,10 @@ import numpy as np
 
 from mtd.bench.common import argparser, check_minimums, config as bench_config, machine
 
+EVAL_SEED = 1_000_000_000  # until the twenty-first session 10_000 + seed: seed s and s + 1
+# shared all but one evaluation world, the random policy had seed 0's, and seed 10's training
+# envs (10_000-10_003) were seed 0's evaluation worlds
+
 
 def run_one(strategy: str, seed: int, steps: int, overrides: list[str], eval_episodes: int):
     from mtd.config import load_config
@@ -24,7 +32,7 @@ def run_one(strategy: str, seed: int, steps: int, overrides: list[str], eval_epi
 
     cfg = load_config("tiny", overrides)
     agent, result = train(cfg, strategy, steps, seed=seed)
-    ev = evaluate(cfg, agent.policy, eval_episodes, seed=10_000 + seed)
+    ev = evaluate(cfg, agent.policy, eval_episodes, seed=EVAL_SEED)
     return result.scores(), ev, result
 
 
@@ -66,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"machine: {machine()}")
     print(f"tiny multi-task grid world, configs/tiny.yaml, {args.steps} env steps per run, "
           f"{args.seeds} seeds, {args.eval_episodes} evaluation episodes per run")
-    rand = evaluate(cfg, None, args.eval_episodes, seed=10_000)
+    rand = evaluate(cfg, None, args.eval_episodes, seed=EVAL_SEED)
     print(f"random policy: Overall {rand['overall_score']:.2f}, Assigned "
           f"{rand['assigned_score']:.2f}, mean assigned success "
           f"{np.mean(rand['assigned_rates']):.1f} %")

@@ -54,6 +54,13 @@ available_node_types:
     resources: {CPU: 8, GPU: 1, learner: 1}
     node_config:
       InstanceType: g5.2xlarge            # 8 vCPU, 32 GiB, 1 NVIDIA A10G (24 GiB)
+      # Without an ImageId Ray 2.61 boots its default AMI, "AWS Deep Learning AMI (Ubuntu
+      # 18.04) V71.0" (CUDA 11.2 and its driver): too old a driver for the CUDA build of
+      # torch 2.13 in mtd-cuda, so the learner would find no usable GPU. Put here a current
+      # GPU AMI of your region with an NVIDIA driver, Docker and the NVIDIA container
+      # toolkit, e.g. the newest "Deep Learning Base OSS Nvidia Driver GPU AMI (Ubuntu
+      # 22.04)" (cluster/README.md has the command that finds its id).
+      ImageId: ami-REPLACE-ME
       BlockDeviceMappings:
         - DeviceName: /dev/sda1
           Ebs: {VolumeSize: 200}

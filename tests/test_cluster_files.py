@@ -150,6 +150,22 @@ def test_launcher_uses_the_images_docker_builds_and_shared_run_storage():
     assert "--dashboard-host=127.0.0.1" in start
 
 
+def test_gpu_nodes_do_not_boot_rays_default_ami_and_the_readme_names_every_placeholder():
+    """Ray's default AMI (a 2023 Deep Learning AMI with CUDA 11.2's driver) cannot run the CUDA
+    build of torch 2.13: the GPU worker names its own, a placeholder the README says to fill."""
+    cfg = load("ray-cluster.yaml")
+    gpus = [t for t in cfg["available_node_types"].values() if t["resources"].get("GPU", 0)]
+    # Ray takes a missing, empty or "latest_dlami" ImageId as its default AMI (its
+    # aws/config.py DEFAULT_AMI, which needs boto3 to import)
+    assert gpus and all(str(t["node_config"].get("ImageId", "")).startswith("ami-")
+                        for t in gpus)
+    text = (CLUSTER / "ray-cluster.yaml").read_text()
+    placeholders = set(re.findall(r"\b[\w-]*REPLACE-ME\b", text))
+    assert placeholders == {"fs-REPLACE-ME", "ami-REPLACE-ME"}
+    readme = (CLUSTER / "README.md").read_text()
+    assert all(f"`{p}`" in readme for p in placeholders)
+
+
 # -- cluster/rayjob.yaml -----------------------------------------------------------------------
 
 def entrypoint_args() -> list[str]:

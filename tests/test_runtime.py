@@ -225,6 +225,34 @@ def test_a_resumed_run_plays_new_worlds():
     assert not any(np.array_equal(x, y) for x, y in zip(a, b))
 
 
+def test_eval_rounds_play_the_worlds_of_their_round():
+    """The evaluator's worlds were seed * 7 + 100_003 + 1000 * rounds played: a restarted
+    evaluator or a resumed run evaluated on the first rounds' worlds again. Now round k (after
+    update k * eval_every) has its own worlds and samples, whoever plays it."""
+    from mtd.runtime.actors import EvalActor
+
+    cfg = load_config("tiny", ["run.eval_every=100", "run.eval_episodes=3"])
+    spec = env_spec(cfg)
+
+    def actor(seed=0):
+        return EvalActor(config_to_dict(cfg), spec, None, seed)
+
+    a, restarted = actor(), actor()
+    assert a.round_seeds(100) == a.round_seeds(199) == restarted.round_seeds(150)
+    rounds = [a.round_seeds(100 * k) for k in range(1, 5)] + [actor(1).round_seeds(100)]
+    flat = [s for r in rounds for s in r]
+    assert len(rounds[0]) == 4 and len(set(flat)) == len(flat)
+
+    def played(ev, version):
+        return sorted(json.dumps({k: v for k, v in line.items() if k != "time"},
+                                 sort_keys=True) for line in ev._play(version))
+
+    first = played(a, 300)
+    played(a, 100)  # a restart (a fresh actor) or an earlier round does not shift round 3
+    assert played(restarted, 300) == first and played(a, 300) == first
+    assert len(first) == 3 and played(a, 400) != first
+
+
 def test_env_actor_seeds_never_repeat_across_seeds_actors_and_resumes():
     """Seed 0's first resume played seed 1's worlds (envs 0-4 of one = envs 3-7 of the other)
     with the arithmetic seeds; hashed ones share nothing over a sweep's grid."""

@@ -56,19 +56,28 @@ def actor_seeds(seed: int, index: int, segment: int, nonce: int, envs: int) -> l
     return [int(v) for v in state.generate_state(envs + 1)]
 
 
-SHARD_STREAM, LEARNER_STREAM = 1, 2  # kept apart from the env actors' four-number tuples
+# kept apart from the env actors' four-number tuples
+SHARD_STREAM, LEARNER_STREAM, EVAL_STREAM = 1, 2, 3
+
+
+def stream_seeds(stream: int, seed: int, index: int, segment: int, nonce: int,
+                 n: int = 1) -> list[int]:
+    """``n`` seeds of shard ``index``'s sampling (``SHARD_STREAM``), of the learner's batch
+    split (``LEARNER_STREAM``, index 0) or of evaluation round ``index`` (``EVAL_STREAM``:
+    its envs and its policy's sampling) in a run with ``seed``, its ``segment``-th start and a
+    restart ``nonce`` (0 for a first start), hashed as :func:`actor_seeds` does. Until the
+    twenty-first session these were ``seed * 100 + i``, ``seed`` and ``seed * 7 + 100_003 +
+    1000 * round`` (+7919 and +31 after a restart): every ``--resume`` and every restart drew
+    the same sample indices again and evaluated on the first rounds' worlds again, and seed 1's
+    shard 0 was seed 0's shard 100."""
+    state = np.random.SeedSequence([int(seed), int(index), int(segment), int(nonce),
+                                    int(stream)])
+    return [int(v) for v in state.generate_state(n)]
 
 
 def stream_seed(stream: int, seed: int, index: int, segment: int, nonce: int) -> int:
-    """The seed of shard ``index``'s sampling (``SHARD_STREAM``) or of the learner's batch
-    split (``LEARNER_STREAM``, index 0) in a run with ``seed``, its ``segment``-th start and a
-    restart ``nonce`` (0 for a first start), hashed as :func:`actor_seeds` does. Until the
-    twenty-first session these were ``seed * 100 + i`` and ``seed``, plus 7919 and 31 after a
-    restart: every ``--resume`` and every restart of one actor drew the same sample indices
-    again, and seed 1's shard 0 was seed 0's shard 100."""
-    state = np.random.SeedSequence([int(seed), int(index), int(segment), int(nonce),
-                                    int(stream)])
-    return int(state.generate_state(1)[0])
+    """The first of :func:`stream_seeds`."""
+    return stream_seeds(stream, seed, index, segment, nonce)[0]
 
 
 def _restart_nonce() -> int:
@@ -218,7 +227,10 @@ class EvalActor:
     """Greedy evaluation episodes (``run.eval_every`` > 0): every ``eval_every`` learner updates
     it takes the newest weights and plays ``run.eval_episodes`` episodes with the greedy
     policy. Their stats lines carry ``mode: "eval"`` and go to ``eval.jsonl``; they do not count
-    towards the env-step budget and never enter replay."""
+    towards the env-step budget and never enter replay. The round that follows learner update
+    ``k * eval_every`` plays the worlds of round ``k`` (:func:`stream_seeds`), so a restarted
+    actor or a resumed run goes on to new worlds, and two runs with one seed evaluate their
+    same rounds on the same worlds."""
 
     def __init__(self, cfg: dict, spec: dict, coordinator, seed: int):
         import torch
@@ -228,15 +240,22 @@ class EvalActor:
         torch.set_num_threads(1)
         self.cfg = config_from_dict(cfg)
         self.spec, self.coordinator = spec, coordinator
-        self.seed = seed * 7 + 100_003
+        self.seed = seed
         self.policy = Policy(self.cfg, spec["num_tasks"], spec["num_actions"],
-                             spec["image_shape"], seed=self.seed)
+                             spec["image_shape"], seed=seed)
         self.rounds = 0
+
+    def round_seeds(self, version: int) -> list[int]:
+        """The env seeds of the round after update ``version``, and its sampling seed (last)."""
+        n = self.cfg.run.eval_episodes
+        return stream_seeds(EVAL_STREAM, self.seed, version // self.cfg.run.eval_every, 0, 0,
+                            n + 1)
 
     def _play(self, version: int) -> list[dict]:
         n = self.cfg.run.eval_episodes
-        base = self.seed + 1000 * self.rounds
-        collector = Collector([make_env(self.cfg.env, seed=base + i) for i in range(n)], base)
+        *env_seeds, base = self.round_seeds(version)
+        collector = Collector([make_env(self.cfg.env, seed=s) for s in env_seeds], base)
+        self.policy.generator.manual_seed(base)  # the latent's samples: the round's own
         collector.policy_version = version
         lines, done = [], [False] * n
         while not all(done):

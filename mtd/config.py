@@ -273,14 +273,15 @@ def config_to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
     return out
 
 
-def steps_problem(steps: int, cfg: "Config") -> str | None:
-    """Why an env-step budget ``steps`` cannot train this config (None when it can): the
-    learner's updates are ``(steps - replay.prefill) // run.train_every``, so a budget below
-    the prefill plus one ``train_every`` ends with no update and an untrained checkpoint."""
+def steps_problem(steps: int, cfg: "Config", flag: str = "--steps") -> str | None:
+    """Why an env-step budget ``steps`` (given as ``flag``) cannot train this config (None
+    when it can): the learner's updates are ``(steps - replay.prefill) // run.train_every``,
+    so a budget below the prefill plus one ``train_every`` ends with no update and an
+    untrained checkpoint."""
     need = cfg.replay.prefill + cfg.run.train_every
     if steps >= need:
         return None
-    return (f"--steps {steps} must be at least {need}: the prefill of {cfg.replay.prefill} env "
+    return (f"{flag} {steps} must be at least {need}: the prefill of {cfg.replay.prefill} env "
             f"steps (replay.prefill) and one run.train_every ({cfg.run.train_every}), for the "
             "learner to train at all")
 

@@ -153,7 +153,7 @@ def _finished(run_dir: Path) -> bool:
 
 def prepare(args: argparse.Namespace) -> dict:
     """Validates every argument; returns what the run needs. Raises :class:`UsageError`."""
-    from mtd.replay import parse_strategy
+    from mtd.replay import training_strategy
 
     if args.steps is not None and args.steps <= 0:
         raise UsageError(f"--steps must be a positive number of env steps, got {args.steps}")
@@ -221,7 +221,7 @@ def prepare(args: argparse.Namespace) -> dict:
         try:
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
-                parse_strategy(args.strategy)
+                training_strategy(args.strategy)
         except ValueError as exc:
             raise UsageError(" ".join(str(exc).split())) from None
         # a custom set without PaFc: one line, not Python's warning format, once every check

@@ -133,11 +133,11 @@ def train(cfg: Config, strategy, steps: int, seed: int = 0, agent=None,
     schedule start again. Episodes are stamped with ``agent.updates`` when they finish, 0
     during the random prefill (the version of random actions, as the Ray runtime stamps it).
     """
-    from mtd.replay import NoCandidateError, ReplayShard, parse_strategy
+    from mtd.replay import NoCandidateError, ReplayShard, training_strategy
 
     if steps <= 0:
         raise ValueError(f"steps must be positive, got {steps}")
-    strategy = parse_strategy(strategy) if not isinstance(strategy, frozenset) else strategy
+    strategy = training_strategy(strategy)
     spec = env_spec(cfg)
     agent = agent if agent is not None else _make_agent(cfg, spec, seed)
     shard = ReplayShard(cfg.replay.capacity, seed=seed)

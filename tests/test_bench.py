@@ -15,6 +15,7 @@ import pytest
      "--compile-ab compares against run.compile=true"),  # after minutes of checks, before
     ("learner", ["--config", "test", "--device", "tpu"], "--device 'tpu'"),
     ("training", ["--config", "tiny", "--strategy", "bogus"], "--strategy: unknown strategy"),
+    ("training", ["--config", "tiny", "--strategy", " "], "--strategy: strategy ' ' is empty"),
     ("peer", ["--config", "test", "--repeats", "0"], "--repeats must be at least 1, got 0"),
     ("peer", ["--config", "test", "--precisions", "64-true"], "invalid choice: '64-true'"),
     ("peer", ["--config", "test", "--set", "model.encoder_kernels=[3,3,3,3]"],
@@ -28,6 +29,9 @@ import pytest
     ("strategies", ["--strategies", "nr,bogus"], "--strategies: unknown strategy 'bogus'"),
     ("strategies", ["--strategies", ","], "--strategies ',' names no strategy"),
     ("strategies", ["--set", "model.deter=x"], "config key 'model.deter' expects int"),
+    # budgets that cannot train: an untrained agent's scores, or a traceback after minutes
+    ("strategies", ["--steps", "100"], "--steps 100 must be at least 502: the prefill of 500"),
+    ("system", ["--run-steps", "509"], "--run-steps 509 must be at least 510"),
     ("system", ["--seconds", "0"], "--seconds must be positive, got 0.0"),  # divided by it
     ("env", ["--seed", "-1"], "--seed must be an integer in [0, 2**32), got -1"),
     ("replay", ["--seed", str(2**32)], "--seed must be an integer in [0, 2**32)"),
@@ -210,7 +214,7 @@ def test_strategies_bench_evaluates_every_run_on_the_same_worlds_apart_from_trai
     monkeypatch.setattr(mtd.loop, "train", fake_train)
     monkeypatch.setattr(mtd.loop, "evaluate", fake_evaluate)
     assert strategies.main(["--strategies", "nr,ac", "--seeds", "12", "--eval-episodes", "50",
-                            "--steps", "10"]) == 0
+                            "--steps", "600"]) == 0
     assert len(trained) == 24 and len(evaluated) == 25  # 2 x 12 runs and the random policy
     assert all(worlds == evaluated[0] for worlds in evaluated)
     assert not evaluated[0] & set().union(*trained)

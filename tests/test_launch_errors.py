@@ -27,6 +27,7 @@ def clean_env(monkeypatch, tmp_path):
 CASES = [
     (["--strategy", "bogus"], "unknown strategy|valid"),
     (["--strategy", "PaFc+XyZz"], "XyZz"),
+    (["--strategy", " "], "strategy ' ' is empty: it replays no window"),  # failed after prefill
     (["--config", "test"], "--strategy is required"),
     (["--strategy", "cpa", "--set", "model.dter=3"], "did you mean model.deter"),
     (["--strategy", "cpa", "--set", "replay.batch=many"], "'replay.batch' expects int"),

@@ -78,6 +78,18 @@ def config(parser: argparse.ArgumentParser, name: str, overrides=()):
         parser.error(str(exc))
 
 
+def check_budget(parser, steps: int, cfg, flag: str = "--steps") -> None:
+    """``parser.error`` for an env-step budget too small to train ``cfg`` at all (below its
+    prefill plus one ``train_every``: ``config.steps_problem``, as ``mtd.launch`` refuses it);
+    such a run reported an untrained agent's scores, or ended in a traceback when no episode
+    had finished."""
+    from mtd.config import steps_problem
+
+    problem = steps_problem(steps, cfg, flag)
+    if problem:
+        parser.error(problem)
+
+
 def check_minimums(parser, args, **minimums: int) -> None:
     """``parser.error`` (usage, exit 2) for the first option below its minimum, e.g.
     ``check_minimums(p, args, steps=1)`` refuses ``--steps 0`` instead of dividing by it."""

@@ -19,7 +19,8 @@ import time
 
 import numpy as np
 
-from mtd.bench.common import argparser, check_minimums, config as bench_config, machine
+from mtd.bench.common import (argparser, check_budget, check_minimums, config as bench_config,
+                               machine)
 
 EVAL_SEED = 1_000_000_000  # until the twenty-first session 10_000 + seed: seed s and s + 1
 # shared all but one evaluation world, the random policy had seed 0's, and seed 10's training
@@ -57,17 +58,18 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     check_minimums(p, args, seeds=1, steps=1, eval_episodes=1, threads=1)
     from mtd.loop import evaluate
-    from mtd.replay import parse_strategy
+    from mtd.replay import training_strategy
 
     strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
     if not strategies:
         p.error(f"--strategies {args.strategies!r} names no strategy")
     for s in strategies:
         try:
-            parse_strategy(s)
+            training_strategy(s)
         except ValueError as exc:
             p.error(f"--strategies: {' '.join(str(exc).split())}")
     cfg = bench_config(p, "tiny", args.set)
+    check_budget(p, args.steps, cfg)
     import torch
 
     torch.set_num_threads(args.threads)

@@ -30,7 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mtd.bench.common import argparser, check_minimums, config as bench_config, machine
+from mtd.bench.common import (argparser, check_budget, check_minimums, config as bench_config,
+                               machine)
 
 PARTS = ("fleet", "act", "run")  # what --skip may name, in the order they run
 
@@ -168,7 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     if not act_envs or min(act_envs) < 1:
         p.error(f"--act-envs {args.act_envs!r}: give a comma list of env counts of at least 1")
     if "run" not in skip:
-        bench_config(p, args.run_config)  # an unknown preset, before the other parts run
+        # an unknown preset or a budget it cannot train on, before the other parts run
+        check_budget(p, args.run_steps, bench_config(p, args.run_config), "--run-steps")
     print(f"machine: {machine()}")
     if "fleet" not in skip:
         # the baseline right before and right after the fleet: on a shared machine the

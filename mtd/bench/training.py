@@ -83,10 +83,10 @@ def main(argv: list[str] | None = None) -> int:
     check_seed(p, args.seed)
     if args.json and not Path(args.json).resolve().parent.is_dir():  # before the run, not after
         p.error(f"--json {args.json!r}: its folder does not exist")
-    from mtd.replay import parse_strategy
+    from mtd.replay import training_strategy
 
     try:  # before the model is built
-        parse_strategy(args.strategy)
+        training_strategy(args.strategy)
     except ValueError as exc:
         p.error(f"--strategy: {' '.join(str(exc).split())}")
     overrides = list(args.set)

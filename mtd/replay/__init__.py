@@ -9,7 +9,7 @@ samples relabeled batches under a strategy.
 from mtd.replay.relabel import STEP_KEYS, relabel
 from mtd.replay.shard import NoCandidateError, ReplayShard
 from mtd.replay.taxonomy import (STRATEGIES, VARIATIONS, Timing, candidates, parse_strategy,
-                                 timings)
+                                 timings, training_strategy)
 
 __all__ = [
     "ReplayShard",
@@ -17,6 +17,7 @@ __all__ = [
     "relabel",
     "STEP_KEYS",
     "parse_strategy",
+    "training_strategy",
     "STRATEGIES",
     "VARIATIONS",
     "Timing",

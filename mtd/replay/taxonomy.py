@@ -135,6 +135,21 @@ def parse_strategy(spec: StrategySpec) -> frozenset[str]:
     return result
 
 
+def training_strategy(spec: StrategySpec) -> frozenset[str]:
+    """:func:`parse_strategy` for a run that trains: the empty set (``''``, ``' '``, ``[]``)
+    is refused, since no window has a candidate task under it and the run would fail at its
+    first sample, after the prefill.
+
+    Raises:
+        ValueError: as :func:`parse_strategy`, or the strategy is empty.
+    """
+    strategy = parse_strategy(spec)
+    if not strategy:
+        raise ValueError(f"strategy {spec!r} is empty: it replays no window, so a run has "
+                         f"nothing to train on; {_valid_text()}")
+    return strategy
+
+
 _WARNED: set[frozenset[str]] = set()  # sets without PaFc already warned about
 
 

@@ -829,19 +829,28 @@ def test_train_step_takes_batches_in_other_lossless_dtypes():
     assert a.train_step(batch) == b.train_step(_batch())
 
 
-def test_no_ray_in_the_model_package():
+def test_no_ray_in_the_learning_core():
+    """docs/runtime.md: mtd/envs, mtd/replay, mtd/model, mtd/metrics and mtd/loop.py never
+    import Ray, in their source or through what they import (a fresh interpreter)."""
+    import subprocess
     import sys
+    from pathlib import Path
 
-    import mtd.model  # noqa: F401
+    import mtd.model
 
-    assert "ray" not in sys.modules or not any(
-        getattr(m, "__name__", "").startswith("mtd.model") and "ray" in vars(m)
-        for m in list(sys.modules.values()) if m is not None)
-    src = os.path.join(os.path.dirname(mtd.model.__file__))
-    for name in os.listdir(src):
-        if name.endswith(".py"):
-            text = open(os.path.join(src, name)).read()
-            assert "import ray" not in text and "from ray" not in text, name
+    core = ["mtd.envs", "mtd.replay", "mtd.model", "mtd.metrics", "mtd.loop"]
+    code = f"import sys; import {', '.join(core)}; print('ray' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, cwd=Path(mtd.model.__file__).parents[2])
+    assert out.stdout.strip() == "False", out.stdout + out.stderr
+    root = Path(mtd.model.__file__).parents[1]
+    files = [root / "metrics.py", root / "loop.py"]
+    for package in ("envs", "replay", "model"):
+        files += sorted((root / package).glob("*.py"))
+    assert len(files) > 20
+    for path in files:
+        text = path.read_text()
+        assert "import ray" not in text and "from ray" not in text, path
 
 
 def test_learner_benchmark_runs(capsys):

@@ -254,6 +254,24 @@ def test_deferred_linear_packed_weights_equal_the_plain_products(monkeypatch):
         torch.testing.assert_close(a, b, atol=2e-2, rtol=1e-2)
 
 
+@pytest.mark.parametrize("value,on", [("0", False), ("no", False), (" False ", False),
+                                      ("1", True), (None, True)])
+def test_packed_linear_switch_reads_the_environment(monkeypatch, value, on):
+    """docs/model.md: ``MTD_PACKED_LINEAR=0`` turns the oneDNN-packed products off."""
+    from mtd.model import nets
+
+    monkeypatch.setattr(nets, "_PACKING", None)
+    monkeypatch.delenv("MTD_PACKED_LINEAR", raising=False)
+    available = nets._packing_available()
+    monkeypatch.setattr(nets, "_PACKING", None)
+    if value is not None:
+        monkeypatch.setenv("MTD_PACKED_LINEAR", value)
+    assert nets._packing_available() is (on and available)
+    d = DeferredLinear(torch.nn.Linear(8, 8), torch.bfloat16)
+    d(torch.randn(4, 8, requires_grad=True)).float().sum().backward()
+    assert bool(d.packed) is (on and available)
+
+
 def test_sampling_is_categorical_and_mode():
     logits = torch.log(torch.tensor([0.1, 0.6, 0.3])).expand(20000, 3)
     u = uniform((20000,), torch.Generator().manual_seed(0))

@@ -301,3 +301,19 @@ def test_properties_on_random_episodes():
                 assert set(got.tolist()) == want
                 assert not past_completed & want
     assert n_exceptional > 0  # the generator does produce all-done episodes
+
+
+@pytest.mark.parametrize("spec", ["", "  ", [], frozenset()])
+def test_training_strategy_refuses_the_empty_set_without_a_warning(spec):
+    """An empty strategy has no candidates: a run failed at its first sample, after the
+    prefill (a whitespace-only --strategy passed launch's check). Refused, not warned about."""
+    import warnings
+
+    from mtd.replay import training_strategy
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ValueError, match="is empty: it replays no window"):
+            training_strategy(spec)
+        assert training_strategy("cpa") == parse_strategy("cpa")
+        assert training_strategy(["PaFc", "NaFc"]) == frozenset({"PaFc", "NaFc"})

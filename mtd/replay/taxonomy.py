@@ -143,11 +143,12 @@ def training_strategy(spec: StrategySpec) -> frozenset[str]:
     Raises:
         ValueError: as :func:`parse_strategy`, or the strategy is empty.
     """
-    strategy = parse_strategy(spec)
-    if not strategy:
+    if not isinstance(spec, str) and isinstance(spec, Iterable):
+        spec = list(spec)  # read once
+    if (not spec.strip()) if isinstance(spec, str) else spec == []:  # refused, not warned
         raise ValueError(f"strategy {spec!r} is empty: it replays no window, so a run has "
                          f"nothing to train on; {_valid_text()}")
-    return strategy
+    return parse_strategy(spec)
 
 
 _WARNED: set[frozenset[str]] = set()  # sets without PaFc already warned about

@@ -106,6 +106,11 @@ class TrainResult:
         return metrics.scores(self.episodes)
 
 
+def train_env_seeds(seed: int, envs: int) -> list[int]:
+    """The env seeds :func:`train` gives its ``envs`` envs for ``seed``."""
+    return [seed * 1000 + i for i in range(envs)]
+
+
 def _make_agent(cfg: Config, spec: dict, seed: int):
     from mtd.model import Agent  # torch is imported only when training
 
@@ -141,7 +146,7 @@ def train(cfg: Config, strategy, steps: int, seed: int = 0, agent=None,
     spec = env_spec(cfg)
     agent = agent if agent is not None else _make_agent(cfg, spec, seed)
     shard = ReplayShard(cfg.replay.capacity, seed=seed)
-    envs = [make_env(cfg.env, seed=seed * 1000 + i) for i in range(cfg.run.envs_per_actor)]
+    envs = [make_env(cfg.env, seed=s) for s in train_env_seeds(seed, cfg.run.envs_per_actor)]
     collector = Collector(envs, seed=seed)
     result = TrainResult()
     t0 = time.perf_counter()

@@ -194,28 +194,32 @@ def test_strategies_bench_evaluates_every_run_on_the_same_worlds_apart_from_trai
         monkeypatch, capsys):
     """Each run was evaluated on env seeds 10_000 + seed onward (seed s and s + 1 shared all
     but one world, seed 10 trained on seed 0's): now one set for all runs and the random
-    policy, none of them a training env's seed."""
+    policy, none of them a training env's seed (the real evaluation, with training replaced:
+    the worlds are the seeds make_env gets)."""
     from types import SimpleNamespace
 
     import mtd.loop
     from mtd.bench import strategies
 
-    evaluated, trained = [], []
+    made, trained = [], []
+    real_make_env = mtd.loop.make_env
     scores = {"overall_score": 1.0, "assigned_score": 1.0, "assigned_rates": [1.0]}
 
     def fake_train(cfg, strategy, steps, seed=0):
-        trained.append({seed * 1000 + i for i in range(cfg.run.envs_per_actor)})
+        trained.append(set(mtd.loop.train_env_seeds(seed, cfg.run.envs_per_actor)))
+        made.append(set())
         return SimpleNamespace(policy=None), SimpleNamespace(scores=lambda: scores)
 
-    def fake_evaluate(cfg, policy, episodes, seed=0):
-        evaluated.append(set(range(seed, seed + episodes)))
-        return scores
+    def recording_make_env(cfg, seed):
+        made[-1].add(seed)
+        return real_make_env(cfg, seed=seed)
 
+    made.append(set())  # the random policy's evaluation comes first
     monkeypatch.setattr(mtd.loop, "train", fake_train)
-    monkeypatch.setattr(mtd.loop, "evaluate", fake_evaluate)
-    assert strategies.main(["--strategies", "nr,ac", "--seeds", "12", "--eval-episodes", "50",
+    monkeypatch.setattr(mtd.loop, "make_env", recording_make_env)
+    assert strategies.main(["--strategies", "ac", "--seeds", "11", "--eval-episodes", "20",
                             "--steps", "600"]) == 0
-    assert len(trained) == 24 and len(evaluated) == 25  # 2 x 12 runs and the random policy
-    assert all(worlds == evaluated[0] for worlds in evaluated)
-    assert not evaluated[0] & set().union(*trained)
+    assert len(trained) == 11 and len(made) == 12  # 11 runs and the random policy
+    assert len(made[0]) == 20 and all(worlds == made[0] for worlds in made)
+    assert not made[0] & set().union(*trained)
     assert "ac " in capsys.readouterr().out

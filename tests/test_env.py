@@ -311,8 +311,10 @@ def test_long_rollouts_are_deterministic_across_instances():
         del junk
         return out
 
-    a, b = images(1), images(2)
-    assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
+    # two instances passed about one time in three without the fix; four never did (6 of 6)
+    a, *others = [images(k) for k in (1, 2, 3, 5)]
+    for b in others:
+        assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
 
 
 def test_task_assignment_rule():

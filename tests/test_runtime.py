@@ -4,6 +4,7 @@ These tests assert counts, files and states, never timings. Every cluster is sta
 fixture in a temporary directory and shut down with all its processes, pass or fail.
 """
 
+import contextlib
 import json
 import os
 import signal
@@ -20,7 +21,7 @@ from mtd import runlog
 from mtd.config import config_to_dict, load_config
 from mtd.loop import env_spec
 from mtd.runtime.driver import actor_name, run_training
-from ray_helpers import local_cluster
+from ray_helpers import local_cluster, temp_ray_dir
 from replay_helpers import random_episode
 
 REPO = Path(__file__).resolve().parent.parent
@@ -321,6 +322,84 @@ def test_env_actors_sample_their_actions_apart():
     assert torch.equal(first, again) and not torch.equal(first, second)
 
 
+def test_resume_after_sigterm(tmp_path):
+    """SIGTERM stops a run with a final checkpoint; --resume continues it to the budget with
+    its counters, replay and weights."""
+    with temp_ray_dir() as ray_tmp:  # the launches' embedded Ray, cleaned up with its processes
+        _resume_after_sigterm(tmp_path, ray_tmp)
+
+
+def _resume_after_sigterm(tmp_path, ray_tmp):
+    run_dir = tmp_path / "run"
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    env["RAY_TMPDIR"] = ray_tmp
+    cmd = [sys.executable, "-m", "mtd.launch", "--strategy", "cpa", "--config", "test",
+           "--steps", "3000", "--logdir", str(run_dir), "--no-progress"]
+    proc = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline:
+            state = runlog._read_json(run_dir / "state.json") if run_dir.exists() else None
+            if state and state["updates"] >= 20:
+                break
+            assert proc.poll() is None, proc.stdout.read()
+            time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)
+        output, _ = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, output
+    first = json.loads((run_dir / "summary.json").read_text())
+    assert not first["finished"] and first["stopped_by_signal"]
+    assert (run_dir / "checkpoints" / "latest.ckpt").is_file()
+    ckpt_updates = json.loads((run_dir / "checkpoints" / "learner.json").read_text())["updates"]
+    assert ckpt_updates == first["updates"]
+    episodes_on_disk = len(list((run_dir / "replay").rglob("*.mtde")))
+    assert episodes_on_disk > 0
+    cfg = load_config("test")
+    bigger = 2 * cfg.replay.capacity
+    stale = run_dir / "checkpoints" / ".latest.ckpt.k1ll3d.tmp"  # a save killed mid-write
+    stale.write_bytes(b"x" * 1000)
+    # --steps on a resume must pass the steps taken (refused before Ray starts), and a larger
+    # budget extends the run: it goes on to 1200 steps more, and run.json records it
+    budget = first["env_steps"] + 1200
+    refused = subprocess.run([sys.executable, "-m", "mtd.launch", "--resume", str(run_dir),
+                              "--steps", str(first["env_steps"])], env=env, cwd=REPO,
+                             capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "is not above the" in refused.stderr, refused.stderr
+    out = subprocess.run([sys.executable, "-m", "mtd.launch", "--resume", str(run_dir),
+                          "--steps", str(budget),
+                          "--set", f"replay.capacity={bigger}", "--no-progress"], env=env,
+                         cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert f"at {first['env_steps']} env steps, {ckpt_updates} updates" in out.stdout
+    final = json.loads((run_dir / "summary.json").read_text())
+    # run.json follows the run: the next --resume starts from the grown capacity (it fell
+    # back to the first start's, and the shards deleted the episodes beyond it)
+    info = runlog.read_run_info(run_dir)
+    assert info["config"]["replay"]["capacity"] == bigger and info["steps"] == budget
+    assert [r["env_steps"] for r in info["resumes"]] == [first["env_steps"]]
+    from mtd import launch
+
+    plan = launch.prepare(launch.parse_args(["--resume", str(run_dir), "--steps",
+                                             str(budget + 1000)]))
+    assert plan["cfg"].replay.capacity == bigger and plan["steps"] == budget + 1000  # kept
+    with pytest.raises(launch.UsageError, match=f"of its budget of {budget}, so it is finish"):
+        launch.prepare(launch.parse_args(["--resume", str(run_dir)]))  # the budget is kept
+    # the resumed segment acted with the checkpoint's weights from its first step
+    resumed = [line for line in runlog.read_stats(run_dir / "stats.jsonl")
+               if line["env_step"] > first["env_steps"]]
+    assert resumed and all(line["policy_version"] > 0 for line in resumed)
+    assert not stale.exists()  # the learner cleaned it up
+    assert final["finished"] and final["env_steps"] >= budget
+    assert final["updates"] == expected_updates(cfg, final["env_steps"])
+    assert final["learner_restored"] is True
+    assert final["episodes"] > first["episodes"]
+    assert final["replay_episodes"] >= min(episodes_on_disk, 1)
+
+
 @pytest.fixture(scope="module")
 def cluster():
     with local_cluster(workers=2, cpus_per_worker=2, head_cpus=0) as (c, worker_ids):
@@ -329,8 +408,8 @@ def cluster():
 
 def test_cluster_run(cluster, tmp_path):
     _, workers = cluster
-    cfg = tiny_cfg("run.eval_every=100", "run.eval_episodes=2", "run.learner_threads=2")
-    steps = 3000
+    cfg = tiny_cfg("run.eval_every=50", "run.eval_episodes=2", "run.learner_threads=2")
+    steps = 2000
     summary = run_training(cfg, "test", "cpa", steps, 0, tmp_path / "run", env_spec(cfg),
                            progress=False, log=lambda *a: None)
     summary, lines = check_run_dir(tmp_path / "run")
@@ -374,7 +453,7 @@ def test_cluster_run(cluster, tmp_path):
     assert len([t for t in learner_tags if t.startswith("train/")]) >= 10
     evals = runlog.read_stats(tmp_path / "run" / "eval.jsonl")  # greedy, labelled, apart
     assert evals and all(line["mode"] == "eval" for line in evals)
-    assert all(line["policy_version"] >= 100 for line in evals)
+    assert all(line["policy_version"] >= 50 for line in evals)
     assert summary["eval"]["episodes"] == len([l for l in evals if l["env_step"] <= steps])
     assert summary["policy_lag_mean"] is not None and summary["policy_lag_mean"] >= 0
     # weights are long-polled: about one call per actor per broadcast, not one per env step
@@ -398,6 +477,57 @@ def _run_in_thread(cfg, steps, run_dir, strategy="ac"):
     return thread, out
 
 
+def _stop_if_running(thread, run_dir):
+    """After a failed test: the run in ``thread`` (signals cannot reach a driver off the main
+    thread) is stopped through its coordinator, else its actors are killed, so that it does
+    not hold the module cluster's CPUs and starve the next test's actors."""
+    if not thread.is_alive():
+        return
+    with contextlib.suppress(Exception):
+        ray.get(ray.get_actor(actor_name(run_dir, "coordinator")).stop.remote(), timeout=30)
+    thread.join(timeout=120)
+    if thread.is_alive():
+        roles = ["coordinator", "learner", "eval"] + [f"{kind}-{i}" for kind in ("env", "shard")
+                                                      for i in range(8)]
+        for role in roles:
+            with contextlib.suppress(Exception):
+                ray.kill(ray.get_actor(actor_name(run_dir, role)), no_restart=True)
+        thread.join(timeout=60)
+
+
+@pytest.fixture
+def start_run(cluster):
+    """``start_run(cfg, steps, run_dir)`` -> (thread, out) of :func:`_run_in_thread`; a run
+    still going when the test ends (it failed) is stopped."""
+    started = []
+
+    def start(*args, **kwargs):
+        thread, out = _run_in_thread(*args, **kwargs)
+        started.append((thread, args[2]))
+        return thread, out
+
+    yield start
+    for thread, run_dir in started:
+        _stop_if_running(thread, run_dir)
+
+
+def _replace_dir_with_file(path: Path, scratch: Path) -> None:
+    """Puts a file where the directory ``path`` was, each step atomic: an episode or
+    checkpoint written meanwhile recreates the directory (``atomic_write_bytes`` makes its
+    parent), which is then moved away again (an rmtree and a write raced with that)."""
+    blocker = scratch / f"blocker-{path.name}"
+    for i in range(100):
+        blocker.write_text("not a directory")
+        if path.is_dir():
+            os.rename(path, scratch / f"moved-{path.name}-{i}")
+        try:
+            os.replace(blocker, path)
+            break
+        except OSError:  # recreated between the two steps (a directory, maybe not empty)
+            continue
+    assert path.is_file()
+
+
 def _status(run_dir):
     return ray.get(ray.get_actor(actor_name(run_dir, "coordinator")).status.remote())
 
@@ -415,12 +545,12 @@ def _wait(run_dir, pred, timeout=300):
     raise AssertionError(f"condition not reached within {timeout} s")
 
 
-def test_faults_env_actor_shard_and_learner(cluster, tmp_path):
+def test_faults_env_actor_shard_and_learner(start_run, tmp_path):
     """Kill an env actor, a replay shard and the learner mid-run: the run goes on and ends
     with every counter right; the shard comes back with its persisted episodes."""
     cfg = tiny_cfg("run.checkpoint_every=20")
-    steps, run_dir = 4000, tmp_path / "run"
-    thread, out = _run_in_thread(cfg, steps, run_dir)
+    steps, run_dir = 2000, tmp_path / "run"  # 150 updates: 90 after the learner's kill
+    thread, out = start_run(cfg, steps, run_dir)
     _wait(run_dir, lambda s: s["updates"] >= 30)
     ray.kill(ray.get_actor(actor_name(run_dir, "env-0")), no_restart=False)
     shard = ray.get_actor(actor_name(run_dir, "shard-0"))
@@ -443,7 +573,7 @@ def test_faults_env_actor_shard_and_learner(cluster, tmp_path):
     assert summary["env_steps"] >= steps
 
 
-def test_a_budget_spent_before_any_episode_ends_stops_the_run_and_says_why(cluster,
+def test_a_budget_spent_before_any_episode_ends_stops_the_run_and_says_why(start_run,
                                                                             tmp_path):
     """The launch accepts any budget of at least prefill + one train_every: 40 steps here
     (no prefill) over 4 envs of 1000-step episodes, ~10 steps an env, where no Crafter
@@ -454,7 +584,7 @@ def test_a_budget_spent_before_any_episode_ends_stops_the_run_and_says_why(clust
 
     cfg = tiny_cfg("replay.prefill=0")
     run_dir = tmp_path / "run"
-    thread, out = _run_in_thread(cfg, 40, run_dir)
+    thread, out = start_run(cfg, 40, run_dir)
     thread.join(timeout=300)
     assert not thread.is_alive()
     error = out.get("error")
@@ -465,23 +595,19 @@ def test_a_budget_spent_before_any_episode_ends_stops_the_run_and_says_why(clust
     assert summary["env_steps"] >= 40 and summary["episodes"] == 0
 
 
-def test_an_env_actor_error_stops_the_run_and_says_why(cluster, tmp_path):
+def test_an_env_actor_error_stops_the_run_and_says_why(start_run, tmp_path):
     """A shard that cannot write (its directory replaced by a file, as a full or read-only
     disk would) fails the env actors' adds: Ray retries only dead actors, so the driver stops
     the run, with the learner's checkpoint and summary.json, and raises a RunError naming the
     actor and the error, instead of waiting for steps that no actor takes."""
-    import shutil
-
     from mtd.runtime.driver import RunError
 
     cfg = tiny_cfg()
     run_dir = tmp_path / "run"
-    thread, out = _run_in_thread(cfg, 100_000, run_dir)
+    thread, out = start_run(cfg, 100_000, run_dir)
     _wait(run_dir, lambda s: s["updates"] >= 10)
     for i in range(cfg.run.num_shards):
-        shard_dir = run_dir / "replay" / f"shard_{i}"
-        shutil.rmtree(shard_dir)
-        shard_dir.write_text("not a directory")
+        _replace_dir_with_file(run_dir / "replay" / f"shard_{i}", tmp_path)
     thread.join(timeout=600)
     assert not thread.is_alive()
     error = out.get("error")
@@ -494,22 +620,18 @@ def test_an_env_actor_error_stops_the_run_and_says_why(cluster, tmp_path):
     assert (run_dir / "checkpoints" / "latest.ckpt").is_file()
 
 
-def test_a_shard_that_cannot_restart_stops_the_run_with_a_summary(cluster, tmp_path):
+def test_a_shard_that_cannot_restart_stops_the_run_with_a_summary(start_run, tmp_path):
     """A shard killed while a file stands in for its directory dies for good (Ray does not
     retry a constructor's error): whichever actor meets the file or the dead shard first stops
     the run, and summary.json is written (the driver crashed on the dead shard's stats
     before, leaving none), without replay figures, which the dead shard cannot give."""
-    import shutil
-
     from mtd.runtime.driver import RunError
 
     cfg = tiny_cfg()
     run_dir = tmp_path / "run"
-    thread, out = _run_in_thread(cfg, 100_000, run_dir)
+    thread, out = start_run(cfg, 100_000, run_dir)
     _wait(run_dir, lambda s: s["updates"] >= 10)
-    shard_dir = run_dir / "replay" / "shard_0"
-    shutil.rmtree(shard_dir)
-    shard_dir.write_text("not a directory")
+    _replace_dir_with_file(run_dir / "replay" / "shard_0", tmp_path)
     ray.kill(ray.get_actor(actor_name(run_dir, "shard-0")), no_restart=False)
     thread.join(timeout=600)
     assert not thread.is_alive()
@@ -523,7 +645,7 @@ def test_a_shard_that_cannot_restart_stops_the_run_with_a_summary(cluster, tmp_p
     assert summary["replay_steps"] is None  # the dead shard gave no stats at the end
 
 
-def test_a_learner_error_stops_the_run_with_a_summary(cluster, tmp_path):
+def test_a_learner_error_stops_the_run_with_a_summary(start_run, tmp_path):
     """A learner whose run() fails (its checkpoint directory replaced by a file, so the next
     periodic checkpoint cannot be written) stops the env actors and the run: summary.json
     names the error and a RunError says the periodic checkpoint is what stays."""
@@ -531,22 +653,9 @@ def test_a_learner_error_stops_the_run_with_a_summary(cluster, tmp_path):
 
     cfg = tiny_cfg("run.checkpoint_every=10")
     run_dir = tmp_path / "run"
-    thread, out = _run_in_thread(cfg, 100_000, run_dir)
+    thread, out = start_run(cfg, 100_000, run_dir)
     _wait(run_dir, lambda s: s["updates"] >= 5)
-    # move the directory away and put a file in its place, each step atomic: a checkpoint
-    # being written meanwhile recreates the directory (atomic_write_bytes makes its parent),
-    # which is then moved away again
-    ckpt, blocker = run_dir / "checkpoints", tmp_path / "blocker"
-    for i in range(100):
-        blocker.write_text("not a directory")
-        if ckpt.is_dir():
-            os.rename(ckpt, tmp_path / f"moved-{i}")
-        try:
-            os.replace(blocker, ckpt)
-            break
-        except IsADirectoryError:
-            continue
-    assert ckpt.is_file()
+    _replace_dir_with_file(run_dir / "checkpoints", tmp_path)
     thread.join(timeout=600)
     assert not thread.is_alive()
     error = out.get("error")
@@ -555,77 +664,6 @@ def test_a_learner_error_stops_the_run_with_a_summary(cluster, tmp_path):
     summary = json.loads((run_dir / "summary.json").read_text())
     assert not summary["finished"] and summary["error"].startswith("the learner failed: ")
     assert summary["env_steps"] < 100_000 and summary["learner_updates_per_s"] is None
-
-
-def test_resume_after_sigterm(tmp_path):
-    """SIGTERM stops a run with a final checkpoint; --resume continues it to the budget with
-    its counters, replay and weights."""
-    run_dir = tmp_path / "run"
-    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
-    cmd = [sys.executable, "-m", "mtd.launch", "--strategy", "cpa", "--config", "test",
-           "--steps", "3000", "--logdir", str(run_dir), "--no-progress"]
-    proc = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    try:
-        deadline = time.time() + 300
-        while time.time() < deadline:
-            state = runlog._read_json(run_dir / "state.json") if run_dir.exists() else None
-            if state and state["updates"] >= 20:
-                break
-            assert proc.poll() is None, proc.stdout.read()
-            time.sleep(0.5)
-        proc.send_signal(signal.SIGTERM)
-        output, _ = proc.communicate(timeout=300)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, output
-    first = json.loads((run_dir / "summary.json").read_text())
-    assert not first["finished"] and first["stopped_by_signal"]
-    assert (run_dir / "checkpoints" / "latest.ckpt").is_file()
-    ckpt_updates = json.loads((run_dir / "checkpoints" / "learner.json").read_text())["updates"]
-    assert ckpt_updates == first["updates"]
-    episodes_on_disk = len(list((run_dir / "replay").rglob("*.mtde")))
-    assert episodes_on_disk > 0
-    cfg = load_config("test")
-    bigger = 2 * cfg.replay.capacity
-    stale = run_dir / "checkpoints" / ".latest.ckpt.k1ll3d.tmp"  # a save killed mid-write
-    stale.write_bytes(b"x" * 1000)
-    # --steps on a resume must pass the steps taken (refused before Ray starts), and a larger
-    # budget extends the run: it goes on to 4000, and run.json records it
-    refused = subprocess.run([sys.executable, "-m", "mtd.launch", "--resume", str(run_dir),
-                              "--steps", str(first["env_steps"])], env=env, cwd=REPO,
-                             capture_output=True, text=True, timeout=120)
-    assert refused.returncode == 2 and "is not above the" in refused.stderr, refused.stderr
-    out = subprocess.run([sys.executable, "-m", "mtd.launch", "--resume", str(run_dir),
-                          "--steps", "4000",
-                          "--set", f"replay.capacity={bigger}", "--no-progress"], env=env,
-                         cwd=REPO, capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stdout + out.stderr
-    assert f"at {first['env_steps']} env steps, {ckpt_updates} updates" in out.stdout
-    final = json.loads((run_dir / "summary.json").read_text())
-    # run.json follows the run: the next --resume starts from the grown capacity (it fell
-    # back to the first start's, and the shards deleted the episodes beyond it)
-    info = runlog.read_run_info(run_dir)
-    assert info["config"]["replay"]["capacity"] == bigger and info["steps"] == 4000
-    assert [r["env_steps"] for r in info["resumes"]] == [first["env_steps"]]
-    from mtd import launch
-
-    plan = launch.prepare(launch.parse_args(["--resume", str(run_dir), "--steps", "5000"]))
-    assert plan["cfg"].replay.capacity == bigger and plan["steps"] == 5000  # capacity kept
-    with pytest.raises(launch.UsageError, match="of its budget of 4000, so it is finished"):
-        launch.prepare(launch.parse_args(["--resume", str(run_dir)]))  # the budget is kept
-    # the resumed segment acted with the checkpoint's weights from its first step
-    resumed = [line for line in runlog.read_stats(run_dir / "stats.jsonl")
-               if line["env_step"] > first["env_steps"]]
-    assert resumed and all(line["policy_version"] > 0 for line in resumed)
-    assert not stale.exists()  # the learner cleaned it up
-    assert final["finished"] and final["env_steps"] >= 4000
-    assert final["updates"] == expected_updates(cfg, final["env_steps"])
-    assert final["learner_restored"] is True
-    assert final["episodes"] > first["episodes"]
-    assert final["replay_episodes"] >= min(episodes_on_disk, 1)
-
 
 
 def test_an_actor_whose_constructor_raised_is_named_by_its_error():

@@ -15,6 +15,7 @@ import pytest
 
 from mtd import runlog, sweep
 from mtd.config import load_config
+from ray_helpers import kill_processes_with
 
 ROOT = Path(__file__).resolve().parent.parent
 TESTS = Path(__file__).resolve().parent
@@ -95,7 +96,10 @@ def fake(tmp_path, monkeypatch):
             return []
         return [json.loads(line) for line in calls.read_text().splitlines() if line]
 
-    return [sys.executable, str(script)], read_calls
+    yield [sys.executable, str(script)], read_calls
+    # a failed test may leave a sweep (its --logdir) or fake runs (their own sessions, which
+    # outlive pytest) going: everything that names this test's folder goes
+    kill_processes_with(str(tmp_path))
 
 
 def quiet(*args):
@@ -138,10 +142,8 @@ def test_sweep_runs_every_strategy_and_seed_and_writes_the_report(tmp_path, fake
 def test_parallel_limit_is_held(tmp_path, fake, monkeypatch):
     launch, calls = fake
     monkeypatch.setenv("FAKE_SLEEP", "0.6")
-    t0 = time.monotonic()
     rc = sweep.run_sweep("nr,fc", 2, 1000, config="test", logdir=tmp_path / "s", parallel=2,
                          launch_cmd=launch, report=False, poll_s=0.05, log=quiet)
-    took = time.monotonic() - t0
     assert rc == 0
     events = sorted((c["t"], +1 if c["event"] == "start" else -1) for c in calls()
                     if c["event"] in ("start", "end"))  # not "sleeping" and the like
@@ -149,9 +151,7 @@ def test_parallel_limit_is_held(tmp_path, fake, monkeypatch):
     for _, d in events:
         live += d
         peak = max(peak, live)
-    assert peak == 2
-    # Four runs of >= 0.6 s two at a time: well under the 2.4 s they take one by one.
-    assert took < 2.4 + 3.0
+    assert peak == 2  # two at a time, never three (no duration asserted: a loaded machine)
 
 
 def test_sweep_resumes_unfinished_runs_and_skips_finished_ones(tmp_path, fake, monkeypatch):

@@ -42,6 +42,7 @@ import pytest
     ("system", ["--act-envs", "8,x"], "--act-envs '8,x': give a comma list"),
     ("system", ["--skip", "fleet,act", "--run-config", "nope"], "unknown config 'nope'"),
     ("replay", ["--persist-steps", "-1"], "--persist-steps must be at least 0, got -1"),
+    ("replay", ["--cores", "4096"], "--cores 4096: this process may use"),
 ])
 def test_bad_numbers_are_usage_errors_before_any_work(capsys, module, argv, message):
     import importlib

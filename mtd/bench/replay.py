@@ -121,6 +121,9 @@ def main(argv: list[str] | None = None) -> int:
     check_seed(parser, args.seed)
     if args.cores and hasattr(os, "sched_setaffinity"):
         allowed = sorted(os.sched_getaffinity(0))
+        if args.cores > len(allowed):  # it pinned to all of them and said nothing
+            parser.error(f"--cores {args.cores}: this process may use {len(allowed)} core(s); "
+                         f"give 1 to {len(allowed)}, or 0 for no pinning")
         os.sched_setaffinity(0, set(allowed[-args.cores:]))
     print(f"machine: {machine()}")
     print(f"cores used: {len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else '?'}"

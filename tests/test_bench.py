@@ -1,6 +1,8 @@
 """The benchmarks' command lines: bad numbers are usage errors (exit 2) before any work, and
 the system bench's report line survives a run too short to have learned weights."""
 
+import re
+
 import pytest
 
 
@@ -224,3 +226,25 @@ def test_strategies_bench_evaluates_every_run_on_the_same_worlds_apart_from_trai
     assert len(made[0]) == 20 and all(worlds == made[0] for worlds in made)
     assert not made[0] & set().union(*trained)
     assert "ac " in capsys.readouterr().out
+
+
+def test_env_and_replay_benches_run_end_to_end(capsys):
+    """The lines docs/benchmarks.md and docs/replay.md quote, from short runs: figures are
+    positive numbers, the compiled world generation makes Crafter's worlds, every strategy
+    and weighting is timed."""
+    from mtd.bench import env, replay
+
+    assert env.main(["--steps", "200", "--block", "100", "--resets", "1"]) == 0
+    out = capsys.readouterr().out
+    rates = re.search(r"plain crafter.Env ([\d.]+) steps/s, MultiTaskCrafter ([\d.]+) steps/s",
+                      out)
+    assert rates and all(float(r) > 0 for r in rates.groups()), out
+    assert "(same worlds)" in out and "without numba" in out, out
+    assert replay.main(["--steps", "2000", "--repeats", "2", "--persist-steps", "500",
+                        "--cores", "0"]) == 0
+    out = capsys.readouterr().out
+    timed = re.findall(r"^  (\S+) +([\d.]+) ms", out, re.M)
+    names = [name for name, _ in timed]
+    assert names == [s + w for w in ("", "+ends") for s in ("nr", "fc", "cpa", "aa", "ac", "all")]
+    assert all(float(ms) > 0 for _, ms in timed)
+    assert "fallbacks: 0" in out and re.search(r"reload [\d,]+ steps/s", out), out

@@ -15,7 +15,8 @@ before numba is imported, and only where all of these hold:
 
 * the host CPU has AVX-512F (elsewhere the flag means nothing);
 * ``NUMBA_CPU_FEATURES`` is not set already (the user's choice wins);
-* numba has not been imported yet in this process (then it would not take effect);
+* numba has not been imported yet in this process (then it would not take effect, and a
+  RuntimeWarning says so: that process's kernels are slower and round otherwise);
 * ``MTD_NUMBA_WIDE`` is not ``0`` / ``false`` / ``no`` (the opt-out).
 
 It changes code generation only: LLVM keeps IEEE semantics for code compiled without
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import os
 import sys
+import warnings
 
 __all__ = ["prefer_wide_vectors"]
 
@@ -39,8 +41,9 @@ def prefer_wide_vectors() -> bool:
     did."""
     if os.environ.get("MTD_NUMBA_WIDE", "1").strip().lower() in ("0", "false", "no"):
         return False
-    if "NUMBA_CPU_FEATURES" in os.environ or "numba" in sys.modules:
+    if "NUMBA_CPU_FEATURES" in os.environ:
         return False
+    late = "numba" in sys.modules
     try:
         import llvmlite.binding as ll
 
@@ -48,6 +51,14 @@ def prefer_wide_vectors() -> bool:
     except (ImportError, RuntimeError):  # no llvmlite (so no numba), or LLVM can't tell
         return False
     if "+avx512f" not in features.split(","):
+        return False
+    if late:  # e.g. `import crafter` (opensimplex) before `import mtd`
+        warnings.warn("mtd: numba was imported before mtd, so its kernels use 256-bit vectors "
+                      "in this process: ~5-8 % slower updates on this AVX-512 CPU, and float32 "
+                      "sums that round otherwise than in processes that import mtd first "
+                      "(another run with the same seed then differs); import mtd first, or "
+                      "set MTD_NUMBA_WIDE=0 everywhere (docs/model.md, item 13)",
+                      RuntimeWarning, stacklevel=3)
         return False
     os.environ["NUMBA_CPU_FEATURES"] = f"{features},{FLAG}"
     return True

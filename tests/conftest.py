@@ -14,6 +14,12 @@ os.environ.setdefault("RAY_AUTH_TOKEN", uuid.uuid4().hex)
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 os.environ.pop("RAY_ADDRESS", None)
 
+# mtd first, before any test module imports crafter (whose opensimplex imports numba): numba
+# fixes its vector width at its first kernel (mtd.numba_target). With tests/test_env.py
+# collected first, this process's kernels ran 256-bit and the same-seed test, whose fresh
+# interpreter imports mtd first, failed on the last bits.
+import mtd  # noqa: E402,F401
+
 
 @pytest.fixture
 def one_thread():

@@ -33,7 +33,7 @@ def _probe(before: str = "", **env) -> dict:
     full.update(env)
     out = subprocess.run([sys.executable, "-c", PROBE.format(before=before)], env=full,
                          capture_output=True, text=True, timeout=120, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return {**json.loads(out.stdout.strip().splitlines()[-1]), "stderr": out.stderr}
 
 
 def test_wide_vectors_on_avx512_hosts_only():
@@ -53,9 +53,16 @@ def test_opt_out_and_user_choice_win():
     assert user["env"] == HOST and FLAG not in user["codegen"].split(",")
 
 
-def test_too_late_once_numba_is_imported():
+def test_too_late_once_numba_is_imported_and_said_so():
+    """`import crafter` (opensimplex's numba) before `import mtd`: 256-bit kernels, slower and
+    rounding otherwise than every process that imports mtd first (the same-seed test failed
+    when pytest collected tests/test_env.py, which imports crafter first, before the others);
+    a warning says so, and only where the wide vectors were due."""
     got = _probe(before="import numba")
     assert got["env"] is None and FLAG not in got["codegen"].split(",")
+    assert ("numba was imported before mtd" in got["stderr"]) is WIDE_HOST, got["stderr"]
+    quiet = _probe(before="import numba", MTD_NUMBA_WIDE="0")
+    assert "numba was imported before mtd" not in quiet["stderr"]
 
 
 @pytest.mark.skipif(not WIDE_HOST, reason="needs an AVX-512 host")

@@ -78,6 +78,9 @@ class Collector:
         else:
             actions, self.state = policy(self.batch(), self.state, greedy=greedy)
             actions = np.asarray(actions)
+            if actions.dtype.kind not in "iu":  # int() cut a policy's 2.9 to 2
+                raise ValueError(f"the policy returned {actions.dtype} actions; actions are "
+                                 f"integers in [0, {self.num_actions})")
         self._first[:] = False
         finished = []
         for i, (env, builder) in enumerate(zip(self.envs, self._builders)):

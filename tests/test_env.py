@@ -273,9 +273,47 @@ def test_bad_constructor_args():
     assert MultiTaskCrafter(length=np.int64(5))._length == 5  # NumPy integers are integers
     with pytest.raises(ValueError, match="render_mode"):
         MultiTaskCrafter(render_mode="human")
-    for bad in (float("nan"), float("inf")):
+    for bad in (float("nan"), float("inf"), "x", None, True):  # a float() error, a bool as 1.0
         with pytest.raises(ValueError, match="health_reward must be a finite number"):
             MultiTaskCrafter(health_reward=bad)
+    for bad in ((64.9, 64), ("64", "64"), 64, (True, 64), "64x64"):  # 64.9 was cut to 64
+        with pytest.raises(ValueError, match=r"size must be \(width, height\) in pixels, two "):
+            MultiTaskCrafter(size=bad)
+    assert MultiTaskCrafter(size=(np.int64(32), 24)).observation_space["image"].shape == (
+        24, 32, 3)
+
+
+def test_bad_seeds_are_refused_at_construction_and_reset_and_numpy_ints_are_seeds():
+    """A bad constructor seed passed until gymnasium raised its own error at the first reset,
+    after the seed had been dropped, so a second reset ran unseeded; np.int64 was refused."""
+    for bad in (-1, 1.5, "7", True):
+        with pytest.raises(ValueError, match="seed must be None or an integer >= 0, got "):
+            MultiTaskCrafter(seed=bad)
+        env = MultiTaskCrafter(area=(16, 16), seed=3)
+        with pytest.raises(ValueError, match="seed must be None or an integer >= 0"):
+            env.reset(seed=bad)
+        assert env.reset()[1]["assigned"] == MultiTaskCrafter(area=(16, 16), seed=3).reset()[1][
+            "assigned"]  # the constructor's seed still stands for the first reset
+    a = MultiTaskCrafter(area=(16, 16), seed=np.int64(3)).reset()[0]["image"]
+    assert np.array_equal(a, MultiTaskCrafter(area=(16, 16), seed=3).reset()[0]["image"])
+
+
+def test_death_on_the_last_step_terminates_and_a_task_completed_then_ends_positive():
+    """Design 3: death terminates (discount 0), also on the time limit's step, never with
+    truncated; the open tasks end on the health loss, a task completed on that step on +1 plus
+    it, which is still positive."""
+    env = MultiTaskCrafter(area=(16, 16), length=3)
+    env.reset(seed=2)
+    noop = env.action_names.index("noop")
+    env.step(noop), env.step(noop)
+    assigned = env._tasks.assigned
+    env._env._player.inventory["health"] = 0  # dies on the next step, the last one
+    env._env._player.achievements[TASKS[assigned]] = 1  # and completes its task on it
+    obs, r, term, trunc, info = env.step(noop)
+    assert term and not trunc and info["discount"] == 0.0
+    assert info["task_completed"][assigned] and r == info["task_rewards"][assigned] > 0
+    others = [j for j in range(NUM_TASKS) if j != assigned]
+    assert not env.completed[others].any() and np.all(info["task_rewards"][others] < 0)
 
 
 def test_health_reward_scales_shaping():
@@ -334,6 +372,23 @@ def test_task_assignment_rule():
     assert ta.assigned in (1, 3)  # nothing left to assign: unchanged
 
 
+def test_reassignment_is_uniform_over_the_open_tasks():
+    """Design 3: a reassignment draws uniformly among the tasks still open; "the first open
+    task" or any other bias passed the test above. 30,000 draws over 3 open tasks: each within
+    5 standard deviations of 10,000 (a first-open rule puts 30,000 on one)."""
+    from mtd.envs.assignment import TaskAssignment
+
+    rng = np.random.default_rng(0)
+    counts = np.zeros(5, int)
+    for _ in range(30_000):
+        ta = TaskAssignment(5, [1, 0, 0, 0, 0])
+        ta.reset(rng)
+        ta.update(np.array([True, True, False, False, False]), rng)  # 0 completes, 1 too
+        counts[ta.assigned] += 1
+    sd = np.sqrt(30_000 * (1 / 3) * (2 / 3))
+    assert counts[:2].sum() == 0 and np.all(np.abs(counts[2:] - 10_000) < 5 * sd), counts
+
+
 def _world(env):
     w = env._world
     objects = [(type(o).__name__, tuple(int(v) for v in o.pos)) for o in w.objects]
@@ -344,10 +399,12 @@ def _world(env):
 @pytest.mark.skipif(not worldgen.AVAILABLE, reason="needs numba")
 def test_compiled_world_generation_makes_crafters_worlds():
     """Cell for cell, object for object (in order) and the random state after generation, on
-    64 worlds of two areas; then the same game for 100 steps."""
+    64 worlds of two areas and 4 each of small and odd ones; then the same game for 100
+    steps."""
     seen = set()
-    for area in ((64, 64), (48, 40)):
-        for seed in range(32):
+    small = [(1, 1), (1, 7), (7, 1), (9, 13), (13, 5)]
+    for area in [(64, 64), (48, 40)] + small:
+        for seed in range(4 if area in small else 32):
             ref = make_deterministic(crafter.Env(area=area, seed=seed))
             fast = make_deterministic(crafter.Env(area=area, seed=seed))
             assert worldgen.install(fast)
@@ -356,12 +413,12 @@ def test_compiled_world_generation_makes_crafters_worlds():
                 (mat_r, obj_r, key_r, pos_r), (mat_f, obj_f, key_f, pos_f) = (
                     _world(ref), _world(fast))
                 assert np.array_equal(mat_r, mat_f), (area, seed)
-                assert obj_r == obj_f and len(obj_r) > 1, (area, seed)
+                assert obj_r == obj_f and len(obj_r) >= (1 if area in small else 2), (area, seed)
                 assert np.array_equal(key_r, key_f) and pos_r == pos_f, (area, seed)
                 seen |= {ref._world._mat_names[i] for i in np.unique(mat_r)}
                 seen |= {kind for kind, _ in obj_r}
             rng = np.random.default_rng(seed)
-            for _ in range(100 if seed < 4 else 0):
+            for _ in range(100 if seed < 4 and area not in small else 0):
                 action = int(rng.integers(17))
                 out_r, out_f = ref.step(action), fast.step(action)
                 assert np.array_equal(out_r[0], out_f[0]) and out_r[1:3] == out_f[1:3]

@@ -192,3 +192,18 @@ def test_the_policy_sees_is_first_on_the_entry_after_a_reset():
     assert finished == [[], [0], [1], [0], [], [0, 1]]
     assert seen == [[True, True], [False, False], [True, False], [False, True],
                     [True, False], [False, False]]
+
+
+def test_the_collector_refuses_a_policys_non_integer_actions_before_any_env_steps():
+    """int() cut a policy's 2.9 to action 2, past the env's own refusal of non-integers."""
+    from mtd.envs import TinyMultiTask
+    from mtd.loop import Collector
+
+    env = TinyMultiTask(seed=0)
+    collector = Collector([env], seed=0)
+    with pytest.raises(ValueError, match="the policy returned float64 actions; actions are "
+                                         r"integers in \[0, 5\)"):
+        collector.step(lambda obs, state, greedy=False: (np.array([2.9]), state))
+    assert collector.steps == 0 and env._steps == 0
+    collector.step(lambda obs, state, greedy=False: (np.array([2], np.int32), state))
+    assert collector.steps == 1

@@ -31,11 +31,34 @@ def test_check_env():
     ({"length": "10"}, r"length must be an integer >= 1 \(steps\), got '10' \(str\)"),
     ({"grid": 5, "size": (16, 16)}, "too small for a 5-cell room"),
     ({"size": (32, 32, 3)}, r"size must be \(width, height\) in pixels"),
+    # tuple() and int() took these: 64.9 was cut to 64, strings passed, a bool was 1 pixel
+    ({"size": (64.9, 64)}, r"size must be \(width, height\) in pixels, two integers >= 1"),
+    ({"size": ("64", "64")}, r"size must be \(width, height\) in pixels"),
+    ({"size": 64}, r"size must be \(width, height\) in pixels, two integers >= 1, got 64"),
+    ({"size": (True, 64)}, r"size must be \(width, height\) in pixels"),
+    ({"seed": -1}, r"seed must be None or an integer >= 0, got -1"),
+    ({"seed": 1.5}, r"seed must be None or an integer >= 0, got 1.5"),
     ({"render_mode": "human"}, "render_mode"),
 ])
 def test_bad_constructor_args(kwargs, match):
     with pytest.raises((ValueError, TypeError), match=match):
         TinyMultiTask(**kwargs)
+
+
+def test_numpy_integer_seeds_and_sizes_and_a_refused_reset_seed():
+    def tasks(env, n=12):  # the first tasks of a few episodes: they follow the seed
+        out = []
+        for _ in range(n):
+            out.append(int(env.reset()[1]["assigned"]))
+        return out
+
+    want = tasks(TinyMultiTask(seed=3, size=(40, 40)))
+    assert len(set(want)) > 1 and want != tasks(TinyMultiTask(seed=4, size=(40, 40)))
+    assert tasks(TinyMultiTask(seed=np.int64(3), size=(np.int64(40), 40))) == want
+    env = TinyMultiTask(seed=3, size=(40, 40))
+    with pytest.raises(ValueError, match="seed must be None or an integer >= 0"):
+        env.reset(seed="3")
+    assert tasks(env) == want  # the refused seed left the constructor's standing
 
 
 def test_size_is_width_height_as_in_crafter():

@@ -14,7 +14,8 @@ import operator
 
 import numpy as np
 
-__all__ = ["TaskAssignment", "check_action", "check_count", "check_distribution"]
+__all__ = ["TaskAssignment", "check_action", "check_count", "check_distribution", "check_pair",
+           "check_seed"]
 
 
 def check_action(action, n: int) -> int:
@@ -45,6 +46,42 @@ def check_count(name: str, value, low: int, high: int | None = None, what: str =
                          f"({type(value).__name__})") from None
     if n < low or (high is not None and n > high):
         raise ValueError(f"{name} must be {valid}, got {n}")
+    return n
+
+
+def check_pair(name: str, value, low: int, what: str) -> tuple[int, int]:
+    """``value`` as (width, height), two ints >= ``low`` (``what``: the unit, e.g. "pixels");
+    a float (64.9 was cut to 64), a string, a bool, a single number or a value below ``low``
+    is refused with a ValueError naming ``name`` and what is valid."""
+    try:
+        if isinstance(value, (str, bytes)):
+            raise TypeError
+        pair = tuple(value)
+    except TypeError:
+        pair = ()
+    try:
+        if len(pair) != 2:
+            raise ValueError
+        return tuple(check_count(name, v, low) for v in pair)
+    except ValueError:
+        raise ValueError(f"{name} must be (width, height) in {what}, two integers >= {low}, "
+                         f"got {value!r}") from None
+
+
+def check_seed(seed) -> int | None:
+    """``seed`` as None or an int >= 0 (NumPy integers too); a float, a string, a bool or a
+    negative number is refused with a ValueError (gymnasium raised its own error type at the
+    first reset, after the env had been built)."""
+    if seed is None:
+        return None
+    try:
+        if isinstance(seed, (bool, np.bool_)):
+            raise TypeError
+        n = operator.index(seed)
+    except TypeError:
+        n = None
+    if n is None or n < 0:
+        raise ValueError(f"seed must be None or an integer >= 0, got {seed!r}")
     return n
 
 

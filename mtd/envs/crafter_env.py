@@ -28,7 +28,8 @@ import numpy as np
 from gymnasium import spaces
 
 from mtd.envs import worldgen
-from mtd.envs.assignment import TaskAssignment, check_action, check_count
+from mtd.envs.assignment import (TaskAssignment, check_action, check_count, check_pair,
+                                 check_seed)
 from mtd.tasks import NUM_TASKS, TASKS
 
 __all__ = ["MIN_SIZE", "MultiTaskCrafter", "make_deterministic"]
@@ -36,19 +37,6 @@ __all__ = ["MIN_SIZE", "MultiTaskCrafter", "make_deterministic"]
 # Crafter draws a 9 x 9 grid of cells (7 rows of world, 2 of inventory), each of size // 9
 # pixels; with fewer than 2 pixels a cell, its textures cannot be drawn (PIL fails at reset).
 MIN_SIZE = 18
-
-
-def _pair(name: str, value, low: int) -> tuple[int, int]:
-    """``value`` as two ints >= ``low``, or a ValueError naming ``name`` and what is valid."""
-    try:
-        pair = tuple(int(v) for v in value)
-    except (TypeError, ValueError):
-        pair = ()
-    if len(pair) != 2 or min(pair) < low or any(int(v) != v for v in value):
-        what = "cells" if name == "area" else "pixels"
-        raise ValueError(f"{name} must be (width, height) in {what}, two integers >= {low}, "
-                         f"got {value!r}")
-    return pair
 
 
 class MultiTaskCrafter(gym.Env):
@@ -84,15 +72,22 @@ class MultiTaskCrafter(gym.Env):
         length = check_count("length", length, 1, what="steps")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        if not np.isfinite(float(health_reward)):
+        try:
+            if isinstance(health_reward, (bool, np.bool_)):
+                raise TypeError
+            finite = np.isfinite(float(health_reward))
+        except (TypeError, ValueError):
+            finite = False
+        if not finite:
             raise ValueError(f"health_reward must be a finite number, got {health_reward!r}")
         self.num_tasks = NUM_TASKS
         self._tasks = TaskAssignment(NUM_TASKS, assignment)
         self._length = length
         self._health_reward = float(health_reward)
-        self._default_seed = seed
+        self._default_seed = check_seed(seed)
         self.render_mode = render_mode
-        area, size = _pair("area", area, 1), _pair("size", size, MIN_SIZE)
+        area, size = check_pair("area", area, 1, "cells"), check_pair("size", size, MIN_SIZE,
+                                                                        "pixels")
         self._env = crafter.Env(area=area, size=size, length=None, seed=0)
         make_deterministic(self._env)
         self.fast_worldgen = bool(fast_worldgen) and worldgen.install(self._env)
@@ -112,10 +107,9 @@ class MultiTaskCrafter(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         # The constructor's seed stands for the first reset's; a seed given there wins.
-        if seed is None:
-            seed = self._default_seed
-        self._default_seed = None
+        seed = self._default_seed if seed is None else check_seed(seed)
         super().reset(seed=seed)
+        self._default_seed = None  # after a reset that took it (a refused seed kept it)
         # Every world seed comes from the env's RNG, so one seed fixes all later episodes too.
         self._env._seed = int(self.np_random.integers(2**31 - 1))
         self._env._episode = 0

@@ -22,7 +22,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from mtd.envs.assignment import TaskAssignment, check_action, check_count
+from mtd.envs.assignment import (TaskAssignment, check_action, check_count, check_pair,
+                                 check_seed)
 
 __all__ = ["TinyMultiTask"]
 
@@ -42,10 +43,8 @@ class TinyMultiTask(gym.Env):
         grid = check_count("grid", grid, 3, what="cells")
         num_tasks = check_count("num_tasks", num_tasks, 1, 8)  # 4 corners, 4 middles of walls
         length = check_count("length", length, 1, what="steps")
-        size = tuple(size)
-        if len(size) != 2:
-            raise ValueError(f"size must be (width, height) in pixels, got {size!r}")
-        if min(int(s) for s in size) // grid < 5:
+        size = check_pair("size", size, 1, "pixels")
+        if min(size) // grid < 5:
             raise ValueError(f"size {tuple(size)!r} is too small for a {grid}-cell room: each "
                              f"cell needs at least 5 pixels, i.e. size >= {5 * grid}")
         if render_mode not in (None, "rgb_array"):
@@ -57,10 +56,10 @@ class TinyMultiTask(gym.Env):
         self.action_names = ("noop", "left", "right", "up", "down")
         # size is (width, height) in pixels, as Crafter's (and so env.size) means it; the
         # image is (height, width, 3)
-        width, height = (int(s) for s in size)
+        width, height = size
         self._grid, self._length, self._size = grid, length, (height, width)
         self._tasks = TaskAssignment(num_tasks, assignment)
-        self._default_seed = seed
+        self._default_seed = check_seed(seed)
         self.render_mode = render_mode
         g = grid - 1
         cells = [(0, 0), (0, g), (g, 0), (g, g), (0, g // 2), (g, g // 2), (g // 2, 0),
@@ -77,10 +76,9 @@ class TinyMultiTask(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         # The constructor's seed stands for the first reset's; a seed given there wins.
-        if seed is None:
-            seed = self._default_seed
-        self._default_seed = None
+        seed = self._default_seed if seed is None else check_seed(seed)
         super().reset(seed=seed)
+        self._default_seed = None  # after a reset that took it
         self._pos = np.array([self._grid // 2, self._grid // 2])
         self._tasks.reset(self.np_random)
         self._steps, self._done = 0, False

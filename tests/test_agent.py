@@ -768,9 +768,17 @@ def test_set_weights_refuses_non_float_weights_and_versions_before_copying():
             bad[last] = w[last].astype(dtype)
             with pytest.raises(ValueError, match=f"weight {last!r} is .*, not a float array"):
                 target.set_weights(bad)
-        bad = {**w, "_version": np.array([1, 2])}
-        with pytest.raises(ValueError, match="_version must be one integer"):
-            policy.set_weights(bad)
+        # NaN, inf, float64 beyond float32 (inf once cast): a diverged learner's weights made
+        # every env take the last action (the sampler's clamp on NaN logits)
+        for value in (np.nan, np.inf, 1e300):
+            bad = dict(w)
+            bad[last] = np.full(w[last].shape, value, np.float64)
+            with pytest.raises(ValueError, match=f"weight {last!r} holds non-finite values"):
+                target.set_weights(bad)
+        for version in (np.array([1, 2]), np.float64(3.0), "7", np.int64(-5)):
+            bad = {**w, "_version": version}  # the agent took these too
+            with pytest.raises(ValueError, match="_version must be one integer >= 0"):
+                target.set_weights(bad)
         after = {k: v.clone() for k, v in target.state_keys().items()} \
             if target is policy else agent.get_weights()
         assert all(np.array_equal(np.asarray(before[k]), np.asarray(after[k])) for k in before)
@@ -1215,6 +1223,24 @@ def test_env_actor_policy_follows_run_eval_state_mean(one_thread):
     _, s_samp = _policy("run.eval_state_mean=false")(obs, None, greedy=True)
     assert len(np.unique(s_mode["stoch"].numpy(), axis=0)) == 1
     assert len(np.unique(s_samp["stoch"].numpy(), axis=0)) > 1
+
+
+def test_is_first_clears_a_non_finite_carried_state(one_thread):
+    """The reset at is_first was a product (NaN * 0 = NaN): a state that bad weights had made
+    NaN survived every later reset and every good set of weights, and the env actor acted
+    with the sampler's clamp (the last action) until restarted."""
+    pol = _policy("run.eval_state_mean=true")
+    obs = _one_obs(2, True)
+    _, fresh = pol(obs, None, greedy=True)
+    poisoned = {"deter": torch.full_like(fresh["deter"], float("nan")),
+                "stoch": torch.full_like(fresh["stoch"], float("inf")),
+                "action": fresh["action"].clone()}
+    _, reset = pol(obs, poisoned, greedy=True)
+    for key in fresh:
+        assert torch.equal(reset[key], fresh[key]), key
+    obs["is_first"] = np.array([True, False])  # only where the episode starts
+    _, half = pol(obs, poisoned, greedy=True)
+    assert torch.isfinite(half["deter"][0]).all() and torch.isnan(half["deter"][1]).all()
 
 
 def test_is_first_zeroes_the_carried_previous_action(one_thread):

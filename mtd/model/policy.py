@@ -87,7 +87,10 @@ def policy_step(encoder: nn.Module, rssm: RSSM, actor: nn.Module, obs: Mapping[s
     else:
         h, z, prev = state["deter"], state["stoch"], state["action"]
     keep = (~first).float()
-    h, z = h * keep[:, None], z * keep[:, None]
+    # a select, not a product: NaN * 0 is NaN, so a state made by bad weights outlived every
+    # later reset and every good set of weights
+    h = torch.where(first[:, None], torch.zeros((), dtype=h.dtype, device=device), h)
+    z = torch.where(first[:, None], torch.zeros((), dtype=z.dtype, device=device), z)
     with precision.autocast() if precision is not None else torch.autocast("cpu", enabled=False):
         embed = encoder(preprocess_images(image, channels_last=True))
         h = rssm.transition(h, z, rssm.action_input(prev, keep)).float()
@@ -141,8 +144,7 @@ class Policy:
 
     def set_weights(self, weights: Mapping[str, np.ndarray]) -> None:
         """Loads actor-side weights (from ``Agent.get_weights``); sets :attr:`version`."""
-        version = weights_version(weights)  # checked before anything is copied
-        load_actor_side(self.state_keys(), weights)
+        version = load_actor_side(self.state_keys(), weights)  # checked before any copy
         if version is not None:
             self.version = version
 
@@ -177,15 +179,21 @@ def weights_version(weights: Mapping[str, np.ndarray]) -> int | None:
     if VERSION_KEY not in weights:
         return None
     v = np.asarray(weights[VERSION_KEY])
-    if v.ndim != 0 or v.dtype.kind not in "iu":
-        raise ValueError(f"weights' {VERSION_KEY} must be one integer, got {v.dtype} of shape "
-                         f"{v.shape}")
+    if v.ndim != 0 or v.dtype.kind not in "iu" or int(v) < 0:
+        raise ValueError(f"weights' {VERSION_KEY} must be one integer >= 0, got {v.dtype} of "
+                         f"shape {v.shape}" + (f" ({int(v)})" if v.ndim == 0 and
+                                               v.dtype.kind in "iu" else ""))
     return int(v)
 
 
-def load_actor_side(target: dict[str, torch.Tensor], weights: Mapping[str, np.ndarray]) -> None:
-    """Copies ``weights`` into the tensors of ``target`` (same names and shapes, float
-    arrays), in place; anything else is a ValueError before a tensor changes."""
+def load_actor_side(target: dict[str, torch.Tensor],
+                    weights: Mapping[str, np.ndarray]) -> int | None:
+    """Copies ``weights`` into the tensors of ``target`` (same names and shapes, float arrays
+    whose values are finite in float32), in place, and returns their :func:`weights_version`;
+    anything else is a ValueError before a tensor changes. A diverged learner's NaN weights
+    made every env act with the last action (the sampler's clamp on NaN logits) while the
+    episodes looked valid."""
+    version = weights_version(weights)
     missing = sorted(set(target) - set(weights))
     if missing:
         raise ValueError(f"weights lack {len(missing)} actor-side tensor(s), e.g. {missing[:3]}")
@@ -199,6 +207,14 @@ def load_actor_side(target: dict[str, torch.Tensor], weights: Mapping[str, np.nd
                              f"{tuple(dst.shape)} (different model config?)")
         if src.dtype.kind != "f":  # ints, bools, strings: the float32 cast took them silently
             raise ValueError(f"weight {key!r} is {src.dtype}, not a float array")
+    arrays = {}
+    with np.errstate(over="ignore"):  # float64 beyond float32's range: inf, refused below
+        for key in target:
+            arrays[key] = np.array(weights[key], dtype=np.float32)  # a copy: writable
+            if not np.isfinite(arrays[key]).all():
+                raise ValueError(f"weight {key!r} holds non-finite values (NaN or inf, or "
+                                 "beyond float32's range): a diverged learner?")
     with torch.no_grad():
         for key, dst in target.items():
-            dst.copy_(torch.from_numpy(np.array(weights[key], dtype=np.float32)))  # to dst.dtype
+            dst.copy_(torch.from_numpy(arrays[key]))  # to dst.dtype
+    return version

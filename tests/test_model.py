@@ -371,6 +371,23 @@ def test_patch_conv_equals_conv2d(monkeypatch):
     assert sum(isinstance(m, PatchConv2d) for m in enc.modules()) == 1
 
 
+def test_patch_conv_takes_an_empty_batch_and_refuses_what_it_would_ignore():
+    """An empty batch failed (p[0, 0, 0] and view(..., -1) of no elements); padding and
+    dilation were ignored silently (other output shapes than Conv2d's), groups failed in a
+    product."""
+    from mtd.model.nets import PatchConv2d
+
+    patch = PatchConv2d(6, 8, 4, stride=2)
+    for compiling in (False, True):
+        x = torch.randn(0, 6, 6, 6, requires_grad=True)
+        y = patch._forward_plain(x) if compiling else patch(x)
+        y.sum().backward()
+        assert y.shape == (0, 8, 2, 2) and x.grad.shape == x.shape
+    for kwargs in ({"padding": 1}, {"dilation": 2}, {"groups": 2}, {"padding": "same"}):
+        with pytest.raises(ValueError, match="PatchConv2d takes padding 0, dilation 1 and groups"):
+            PatchConv2d(6, 8, 4, **kwargs)
+
+
 @pytest.mark.parametrize("channels_last", [False, True])
 @pytest.mark.parametrize("size,kernel,stride,out", [
     (7, 4, 2, 5), (5, 5, 2, 5), (4, (4, 3), (2, 1), 5),

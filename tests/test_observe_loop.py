@@ -55,6 +55,27 @@ def _run(r, x, fused, bf16, modes=False, use=(True, True, True), monkeypatch=Non
     return res, out
 
 
+def test_malformed_noise_is_refused_and_an_empty_batch_has_gradients(monkeypatch):
+    """The fused loop read noise[t, r, s] from whatever it was given: (1, B, S) read past the
+    array, (B, L, S) and (L, B, 1) gave finite z from the wrong uniforms (the reference loop
+    raises on each). Its backward failed on B = 0 (a reshape of 0 elements with -1)."""
+    r, x = _rssm(), _inputs()
+    monkeypatch.setattr(observe_loop, "_ENABLED", True)
+    for shape in ((1, B, S), (B, L, S), (L, B, 1), (L, B, S, 1)):
+        with pytest.raises(ValueError, match=r"noise must be \(L, B, stoch\)"):
+            r.observe(x["embed"], x["action"], x["is_first"], x["task"], torch.rand(shape))
+    empty = {k: v[:0] if k != "noise" else v[:, :0] for k, v in x.items() if k != "out_grads"}
+    empty["embed"] = empty["embed"].detach().requires_grad_()
+    for fused_loop in (True, False):
+        monkeypatch.setattr(observe_loop, "_ENABLED", fused_loop)
+        r.zero_grad(set_to_none=True)
+        out = r.observe(empty["embed"], empty["action"], empty["is_first"], empty["task"],
+                        empty["noise"])
+        sum(o.float().sum() for o in out).backward()
+        assert out[0].shape == (0, L, D) and empty["embed"].grad.shape == (0, L, E)
+        assert r.gru.linear.weight.grad is not None and not r.gru.linear.weight.grad.any()
+
+
 def _rel(a, b):
     return ((a - b).norm() / a.norm().clamp_min(1e-12)).item()
 

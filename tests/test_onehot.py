@@ -102,6 +102,23 @@ def test_mlp_on_one_hot_states_equals_the_mlp_on_the_tensor(layers, prefix):
         torch.testing.assert_close(step(states[1]), want[1].detach(), atol=1e-5, rtol=1e-5)
 
 
+def test_one_hot_linear_with_no_dense_columns_and_gather_add_with_no_block():
+    """States that are only the one-hot block (no dense part: OneHotStates takes them) failed
+    at reshape(-1, 0); gather_add with S = 0 raised ZeroDivisionError inside numba."""
+    torch.manual_seed(2)
+    index = torch.randint(0, C, (7, S), dtype=torch.int32)
+    states = OneHotStates(torch.zeros(7, 0), index, 0, C)
+    lin = nn.Linear(S * C, 5)
+    got = OneHotLinear(lin, 0, S * C, states.width, torch.float32)(states)
+    torch.testing.assert_close(got, lin(states.full()), atol=1e-5, rtol=1e-5)
+    from mtd.model import fused
+
+    if fused.onehot_fusable(torch.zeros(2, 3)):
+        with pytest.raises(ValueError, match="int32 indices \\(R, S\\)"):
+            fused.gather_add(torch.zeros(3, 4), torch.zeros(3, 0, dtype=torch.int32),
+                             torch.zeros(0, 4))
+
+
 @pytest.mark.parametrize("at,n_in,bias", [
     (0, S * C + 6, True),  # the block first, the layer reads dense columns after it
     (D, D + S * C + 2, False),  # a prefix into the columns after the block, no bias

@@ -49,6 +49,11 @@ def test_gru_gates_propagate_nan_and_refuse_autograd_or_other_inputs():
         fused.gru_gates(parts.float(), norm, -1.0, h)
     with torch.no_grad(), pytest.raises(ValueError, match="LayerNorm over 96"):
         fused.gru_gates(parts, nn.LayerNorm(32), -1.0, h)
+    # an h of other rows: the kernel wrote parts' rows into a buffer shaped as h (past its end,
+    # or leaving rows of uninitialised memory)
+    for other in (torch.randn(1, 32), torch.randn(40, 32), torch.randn(4, 1, 32)):
+        with torch.no_grad(), pytest.raises(ValueError, match="h \\(N, D\\)"):
+            fused.gru_gates(parts, norm, -1.0, other)
 
 
 def test_gru_cell_takes_the_kernel_only_without_autograd(monkeypatch):

@@ -238,7 +238,11 @@ def gru_gates(parts: torch.Tensor, norm: nn.LayerNorm, update_bias: float,
     in float32 (what :class:`mtd.model.nets.GRUCell` computes with PyTorch ops: one float32
     copy of ``parts``, a LayerNorm and five elementwise passes). parts (N, 3D) bf16, h (N, D);
     returns the new state (N, D) float32. No autograd (see :func:`rollout_fusable`)."""
-    if not _rollout_input(parts) or parts.dim() != 2 or parts.shape[1] != 3 * h.shape[-1]:
+    # h's shape in full: the kernel writes parts' N rows into a buffer shaped as h (fewer rows
+    # wrote past its end; more left rows of uninitialised memory)
+    if (not _rollout_input(parts) or parts.dim() != 2 or h.dim() != 2
+            or tuple(h.shape) != (parts.shape[0], parts.shape[1] // 3)
+            or parts.shape[1] != 3 * h.shape[1]):
         raise ValueError(f"gru_gates needs contiguous bf16 CPU pre-activations (N, 3D) without "
                          f"autograd and h (N, D); got {parts.dtype} {tuple(parts.shape)}, h "
                          f"{tuple(h.shape)}")
@@ -298,12 +302,12 @@ def _onehot_args(x: torch.Tensor, index: torch.Tensor, rows: int, what: str):
     """Checks and the raw arrays of :func:`gather_add` / :func:`scatter_rows`."""
     if (not onehot_fusable(x) or x.dim() != 2 or not x.is_contiguous() or index.dim() != 2
             or index.dtype != torch.int32 or index.shape[0] != x.shape[0]
-            or rows % max(1, index.shape[1]) or not index.is_contiguous()):
+            or index.shape[1] == 0 or rows % index.shape[1] or not index.is_contiguous()):
         raise ValueError(f"{what} needs a contiguous (R, O) bf16/float32 CPU tensor, int32 "
                          f"indices (R, S) and S C weight rows; got {x.dtype} "
                          f"{tuple(x.shape)}, indices {index.dtype} {tuple(index.shape)}, "
                          f"{rows} rows")
-    classes = rows // max(1, index.shape[1])
+    classes = rows // index.shape[1]
     if _run(_kernels().onehot.outside, index.numpy(), classes):
         raise ValueError(f"{what}: indices must lie in [0, {classes}), got "
                          f"[{int(index.min())}, {int(index.max())}]")

@@ -58,7 +58,7 @@ SIGNATURES: dict[str, dict[str, tuple[str, ...]]] = {
     },
     "layout_kernels": {
         "overlap_add": ("h5 f1 h3 i i", "w5 f1 w3 i i"),
-        "transpose": ("h2 h2",),
+        "transpose": ("h2 h2", "f2 f2"),  # fused.transposed takes float32 too
         "windows": ("f4 f6 i i", "h4 h6 i i"),
     },
     "ln_elu_kernels": {

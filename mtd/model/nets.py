@@ -265,7 +265,7 @@ class OneHotLinear:
 
     def __call__(self, x: OneHotStates) -> torch.Tensor:
         lead = x.dense.shape[:-1]
-        dense = x.dense.reshape(-1, x.dense.shape[-1]).to(self.dtype)
+        dense = x.dense.reshape(lead.numel(), x.dense.shape[-1]).to(self.dtype)  # Dd may be 0
         index = x.index.reshape(-1, x.index.shape[-1]).contiguous()
         lay = self.layer
         if torch.is_grad_enabled() and dense.requires_grad:
@@ -410,6 +410,13 @@ class PatchConv2d(nn.Conv2d):
     output pixels into the input gradient directly (13 ms against 55 ms for the backward of
     ``unfold`` at paper size). Groups 1, dilation 1, no padding."""
 
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        if (self.padding not in ((0, 0), "valid") or self.dilation != (1, 1) or self.groups != 1
+                or self.padding_mode != "zeros"):  # the patches ignored them silently
+            raise ValueError(f"PatchConv2d takes padding 0, dilation 1 and groups 1, got padding "
+                             f"{self.padding}, dilation {self.dilation}, groups {self.groups}")
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if torch.compiler.is_compiling():  # plain ops for the compiler to fuse
             return self._forward_plain(x)
@@ -417,7 +424,7 @@ class PatchConv2d(nn.Conv2d):
         n = x.shape[0]
         ho, wo = ((x.shape[2 + i] - self.kernel_size[i]) // self.stride[i] + 1 for i in (0, 1))
         y = _PatchConvFn.apply(x, weight, bias, self)  # (N * Ho * Wo, out)
-        return y.view(n, ho, wo, -1).permute(0, 3, 1, 2)  # NCHW view of NHWC memory
+        return y.view(n, ho, wo, self.out_channels).permute(0, 3, 1, 2)  # NCHW view of NHWC
 
     def patches(self, x: torch.Tensor) -> torch.Tensor:
         """(N, C, H, W) -> the (N, Ho, Wo, C, kh, kw) view of its patches."""
@@ -427,9 +434,9 @@ class PatchConv2d(nn.Conv2d):
     def _forward_plain(self, x: torch.Tensor) -> torch.Tensor:
         p = self.patches(x)
         n, ho, wo = p.shape[:3]
-        y = F.linear(p.reshape(n * ho * wo, -1), self.weight.reshape(self.out_channels, -1),
-                     self.bias)
-        return y.view(n, ho, wo, -1).permute(0, 3, 1, 2)
+        y = F.linear(p.reshape(n * ho * wo, self.weight[0].numel()),
+                     self.weight.reshape(self.out_channels, -1), self.bias)
+        return y.view(n, ho, wo, self.out_channels).permute(0, 3, 1, 2)
 
 
 class _PatchConvFn(torch.autograd.Function):
@@ -438,7 +445,7 @@ class _PatchConvFn(torch.autograd.Function):
         p = mod.patches(x)
         ctx.patch_shape, ctx.x_shape, ctx.stride = p.shape, x.shape, mod.stride
         ctx.has_bias = bias is not None
-        p = p.reshape(-1, p[0, 0, 0].numel())
+        p = p.reshape(-1, p.shape[3] * p.shape[4] * p.shape[5])  # also for an empty batch
         ctx.save_for_backward(p, weight)
         with torch.autocast(x.device.type, enabled=False):
             return F.linear(p, weight.reshape(weight.shape[0], -1), bias)

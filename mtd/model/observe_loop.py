@@ -85,6 +85,10 @@ def observe(rssm: nn.Module, post_in: torch.Tensor, a_in: torch.Tensor, keep: to
     Returns h (B, L, deter) and z (B, L, zdim) float32 (z with straight-through gradients)
     and the logits (B, L, stoch, classes) in ``dtype``.
     """
+    B, L = post_in.shape[:2]
+    if noise is not None and tuple(noise.shape) != (L, B, rssm.stoch):  # the kernels index it
+        raise ValueError(f"noise must be (L, B, stoch) = {(L, B, rssm.stoch)} uniforms, got "
+                         f"{tuple(noise.shape)}")
     norms = (rssm.img_in_norm, rssm.gru.norm, rssm.post_norm)
     spec = dict(rssm=rssm, keep=keep.detach().float().contiguous(), dtype=dtype,
                 noise=None if noise is None else noise.detach().float().contiguous(),
@@ -198,13 +202,13 @@ class _ObserveFn(torch.autograd.Function):
                     gz_prod = _raw(lz._product(Gz[t], True))
 
             def weight_grad(G, X):
-                G, X = G.reshape(L * B, -1), X.reshape(L * B, -1)
+                G, X = G.reshape(L * B, G.shape[-1]), X.reshape(L * B, X.shape[-1])  # B = 0
                 # a transposed copy where the bf16 product over G^T's view is slow (nets.Linear)
                 wide = G.dtype == torch.bfloat16 and X.shape[1] >= WIDE_INPUT
                 return ((fused.transposed(G) if wide else G.t()) @ X).float()
 
             def bias_grad(G):
-                return G.reshape(L * B, -1).float().sum(0)
+                return G.reshape(L * B, G.shape[-1]).float().sum(0)
 
             grads = (Gph.transpose(0, 1).to(ctx.dtypes[0]), ga.to(ctx.dtypes[1]),
                      weight_grad(Gz, Xz), bias_grad(Gz), dg1, db1,

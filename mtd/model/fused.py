@@ -240,9 +240,8 @@ def gru_gates(parts: torch.Tensor, norm: nn.LayerNorm, update_bias: float,
     returns the new state (N, D) float32. No autograd (see :func:`rollout_fusable`)."""
     # h's shape in full: the kernel writes parts' N rows into a buffer shaped as h (fewer rows
     # wrote past its end; more left rows of uninitialised memory)
-    if (not _rollout_input(parts) or parts.dim() != 2 or h.dim() != 2
-            or tuple(h.shape) != (parts.shape[0], parts.shape[1] // 3)
-            or parts.shape[1] != 3 * h.shape[1]):
+    if (not _rollout_input(parts) or parts.dim() != 2 or parts.shape[1] % 3
+            or tuple(h.shape) != (parts.shape[0], parts.shape[1] // 3)):
         raise ValueError(f"gru_gates needs contiguous bf16 CPU pre-activations (N, 3D) without "
                          f"autograd and h (N, D); got {parts.dtype} {tuple(parts.shape)}, h "
                          f"{tuple(h.shape)}")

@@ -180,9 +180,7 @@ def weights_version(weights: Mapping[str, np.ndarray]) -> int | None:
         return None
     v = np.asarray(weights[VERSION_KEY])
     if v.ndim != 0 or v.dtype.kind not in "iu" or int(v) < 0:
-        raise ValueError(f"weights' {VERSION_KEY} must be one integer >= 0, got {v.dtype} of "
-                         f"shape {v.shape}" + (f" ({int(v)})" if v.ndim == 0 and
-                                               v.dtype.kind in "iu" else ""))
+        raise ValueError(f"weights' {VERSION_KEY} must be one integer >= 0, got {v!r}")
     return int(v)
 
 

@@ -273,7 +273,7 @@ def test_bad_constructor_args():
     assert MultiTaskCrafter(length=np.int64(5))._length == 5  # NumPy integers are integers
     with pytest.raises(ValueError, match="render_mode"):
         MultiTaskCrafter(render_mode="human")
-    for bad in (float("nan"), float("inf"), "x", None, True):  # a float() error, a bool as 1.0
+    for bad in (float("nan"), float("inf"), "x", "0.5", None, True, 10**400):  # bool as 1.0
         with pytest.raises(ValueError, match="health_reward must be a finite number"):
             MultiTaskCrafter(health_reward=bad)
     for bad in ((64.9, 64), ("64", "64"), 64, (True, 64), "64x64"):  # 64.9 was cut to 64

@@ -240,6 +240,9 @@ def test_eval_rounds_play_the_worlds_of_their_round():
 
     a, restarted = actor(), actor()
     assert a.round_seeds(100) == a.round_seeds(199) == restarted.round_seeds(150)
+    # a run resumed at update 350 evaluated round 3 (its last, at 300) again first
+    assert a.first_at == 100 and EvalActor(config_to_dict(cfg), spec, None, 0, 350).first_at == 400
+    assert EvalActor(config_to_dict(cfg), spec, None, 0, 400).first_at == 500
     rounds = [a.round_seeds(100 * k) for k in range(1, 5)] + [actor(1).round_seeds(100)]
     flat = [s for r in rounds for s in r]
     assert len(rounds[0]) == 4 and len(set(flat)) == len(flat)
@@ -285,7 +288,7 @@ def test_shard_and_learner_seeds_differ_per_resume_restart_and_stream(tmp_path):
            for nonce in (0, 5, 9) for s in actor_seeds(seed, index, segment, nonce, 8)}
     assert len(set(seeds)) == len(keys) and not env & set(seeds)
     assert stream_seed(SHARD_STREAM, 1, 2, 0, 0) == stream_seed(SHARD_STREAM, 1, 2, 0, 0)
-    assert seeds[0] != stream_seed(SHARD_STREAM, 0, 100, 0, 0)  # seed 1 shard 0 vs seed 0 shard 100
+    assert stream_seed(SHARD_STREAM, 1, 0, 0, 0) != stream_seed(SHARD_STREAM, 0, 100, 0, 0)
     # the shard actor samples with its stream: another segment, other windows from one replay
     rng = np.random.default_rng(0)
     episodes = [encode(random_episode(rng, max_steps=40, p_death=0)) for _ in range(6)]
@@ -408,7 +411,8 @@ def cluster():
 
 def test_cluster_run(cluster, tmp_path):
     _, workers = cluster
-    cfg = tiny_cfg("run.eval_every=50", "run.eval_episodes=2", "run.learner_threads=2")
+    # the first greedy round at update 40 of 150: it must end before the run does
+    cfg = tiny_cfg("run.eval_every=40", "run.eval_episodes=2", "run.learner_threads=2")
     steps = 2000
     summary = run_training(cfg, "test", "cpa", steps, 0, tmp_path / "run", env_spec(cfg),
                            progress=False, log=lambda *a: None)
@@ -453,7 +457,7 @@ def test_cluster_run(cluster, tmp_path):
     assert len([t for t in learner_tags if t.startswith("train/")]) >= 10
     evals = runlog.read_stats(tmp_path / "run" / "eval.jsonl")  # greedy, labelled, apart
     assert evals and all(line["mode"] == "eval" for line in evals)
-    assert all(line["policy_version"] >= 50 for line in evals)
+    assert all(line["policy_version"] >= 40 for line in evals)
     assert summary["eval"]["episodes"] == len([l for l in evals if l["env_step"] <= steps])
     assert summary["policy_lag_mean"] is not None and summary["policy_lag_mean"] >= 0
     # weights are long-polled: about one call per actor per broadcast, not one per env step

@@ -73,10 +73,10 @@ class MultiTaskCrafter(gym.Env):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         try:
-            if isinstance(health_reward, (bool, np.bool_)):
+            if isinstance(health_reward, (bool, np.bool_, str, bytes)):
                 raise TypeError
             finite = np.isfinite(float(health_reward))
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             finite = False
         if not finite:
             raise ValueError(f"health_reward must be a finite number, got {health_reward!r}")

@@ -205,14 +205,14 @@ def load_actor_side(target: dict[str, torch.Tensor],
                              f"{tuple(dst.shape)} (different model config?)")
         if src.dtype.kind != "f":  # ints, bools, strings: the float32 cast took them silently
             raise ValueError(f"weight {key!r} is {src.dtype}, not a float array")
-    arrays = {}
-    with np.errstate(over="ignore"):  # float64 beyond float32's range: inf, refused below
-        for key in target:
-            arrays[key] = np.array(weights[key], dtype=np.float32)  # a copy: writable
-            if not np.isfinite(arrays[key]).all():
-                raise ValueError(f"weight {key!r} holds non-finite values (NaN or inf, or "
-                                 "beyond float32's range): a diverged learner?")
+    limit = np.finfo(np.float32).max
+    for key in target:  # on the sources: no second copy of the weights
+        src = np.asarray(weights[key])
+        if not (np.isfinite(src).all() and (src.dtype.itemsize <= 4 or src.size == 0
+                                            or np.abs(src).max() <= limit)):
+            raise ValueError(f"weight {key!r} holds non-finite values (NaN or inf, or beyond "
+                             "float32's range): a diverged learner?")
     with torch.no_grad():
         for key, dst in target.items():
-            dst.copy_(torch.from_numpy(arrays[key]))  # to dst.dtype
+            dst.copy_(torch.from_numpy(np.array(weights[key], dtype=np.float32)))  # to dst.dtype
     return version

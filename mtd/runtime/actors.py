@@ -228,11 +228,13 @@ class EvalActor:
     it takes the newest weights and plays ``run.eval_episodes`` episodes with the greedy
     policy. Their stats lines carry ``mode: "eval"`` and go to ``eval.jsonl``; they do not count
     towards the env-step budget and never enter replay. The round that follows learner update
-    ``k * eval_every`` plays the worlds of round ``k`` (:func:`stream_seeds`), so a restarted
-    actor or a resumed run goes on to new worlds, and two runs with one seed evaluate their
-    same rounds on the same worlds."""
+    ``k * eval_every`` plays the worlds of round ``k`` (:func:`stream_seeds`), and two runs
+    with one seed evaluate their same rounds on the same worlds. A resumed run's first round
+    is the one after its restored update count's next multiple of ``eval_every``, so it goes
+    on to new worlds; a restarted evaluator plays the round of the newest weights, which
+    repeats the last round's worlds when it had finished that round before it died."""
 
-    def __init__(self, cfg: dict, spec: dict, coordinator, seed: int):
+    def __init__(self, cfg: dict, spec: dict, coordinator, seed: int, updates: int = 0):
         import torch
 
         from mtd.model import Policy
@@ -244,6 +246,8 @@ class EvalActor:
         self.policy = Policy(self.cfg, spec["num_tasks"], spec["num_actions"],
                              spec["image_shape"], seed=seed)
         self.rounds = 0
+        # a resumed run (``updates`` restored) evaluated its last round's worlds again first
+        self.first_at = (int(updates) // self.cfg.run.eval_every + 1) * self.cfg.run.eval_every
 
     def round_seeds(self, version: int) -> list[int]:
         """The env seeds of the round after update ``version``, and its sampling seed (last)."""
@@ -270,7 +274,7 @@ class EvalActor:
 
     def run(self) -> int:
         every = self.cfg.run.eval_every
-        next_at = every
+        next_at = self.first_at
         while True:
             status = ray.get(self.coordinator.status.remote())
             if status["stopped"] or status["done"]:

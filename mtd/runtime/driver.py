@@ -177,7 +177,7 @@ def start_actors(cfg: Config, spec: dict, strategy: str, run_dir: Path, seed: in
     evaluator = None
     if r.eval_every > 0:
         evaluator = ray.remote(num_cpus=0, **RESTART)(EvalActor).options(
-            **name("eval")).remote(cfg_dict, spec, coordinator, seed)
+            **name("eval")).remote(cfg_dict, spec, coordinator, seed, updates)
     return Run(coordinator, shards, learner, env_actors, evaluator)
 
 

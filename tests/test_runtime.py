@@ -549,12 +549,26 @@ def _wait(run_dir, pred, timeout=300):
     raise AssertionError(f"condition not reached within {timeout} s")
 
 
-def test_faults_env_actor_shard_and_learner(start_run, tmp_path):
-    """Kill an env actor, a replay shard and the learner mid-run: the run goes on and ends
-    with every counter right; the shard comes back with its persisted episodes."""
-    cfg = tiny_cfg("run.checkpoint_every=20")
+def _eval_lines_after(run_dir, version, timeout=300):
+    """Waits for a greedy round of a policy newer than ``version`` in ``eval.jsonl``."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        lines = runlog.read_stats(run_dir / runlog.EVAL_STATS)  # a torn last line is left out
+        if any(line["policy_version"] > version for line in lines):
+            return lines
+        time.sleep(0.2)
+    raise AssertionError(f"no greedy round after version {version} within {timeout} s")
+
+
+def test_faults_env_actor_shard_evaluator_and_learner(start_run, tmp_path):
+    """Kill an env actor, a replay shard, the greedy evaluator and the learner mid-run: the
+    run goes on and ends with every counter right; the shard comes back with its persisted
+    episodes, the evaluator with its rounds (Ray retries its ``run`` on the new actor)."""
+    cfg = tiny_cfg("run.checkpoint_every=20", "run.eval_every=10", "run.eval_episodes=1")
     steps, run_dir = 2000, tmp_path / "run"  # 150 updates: 90 after the learner's kill
     thread, out = start_run(cfg, steps, run_dir)
+    before_kill = max(line["policy_version"] for line in _eval_lines_after(run_dir, 0))
+    ray.kill(ray.get_actor(actor_name(run_dir, "eval")), no_restart=False)
     _wait(run_dir, lambda s: s["updates"] >= 30)
     ray.kill(ray.get_actor(actor_name(run_dir, "env-0")), no_restart=False)
     shard = ray.get_actor(actor_name(run_dir, "shard-0"))
@@ -571,10 +585,13 @@ def test_faults_env_actor_shard_and_learner(start_run, tmp_path):
     assert not thread.is_alive() and "error" not in out, out.get("error")
     summary, _ = check_run_dir(run_dir)
     assert summary["finished"] and summary["learner_restored"] is True
-    assert not (run_dir / runlog.EVAL_STATS).exists()  # no greedy evaluation, no eval file
-    assert "eval" not in summary
     assert summary["updates"] == expected_updates(cfg, summary["env_steps"])
     assert summary["env_steps"] >= steps
+    # the restarted evaluator went on playing greedy rounds of newer weights, one episode each
+    evals = runlog.read_stats(run_dir / runlog.EVAL_STATS)
+    assert max(line["policy_version"] for line in evals) > before_kill
+    assert all(line["mode"] == "eval" and line["policy_version"] >= 10 for line in evals)
+    assert summary["eval"]["episodes"] == len([l for l in evals if l["env_step"] <= steps])
 
 
 def test_a_budget_spent_before_any_episode_ends_stops_the_run_and_says_why(start_run,
@@ -597,6 +614,8 @@ def test_a_budget_spent_before_any_episode_ends_stops_the_run_and_says_why(start
     summary = json.loads((run_dir / "summary.json").read_text())
     assert not summary["finished"] and summary["updates"] == 0
     assert summary["env_steps"] >= 40 and summary["episodes"] == 0
+    assert not (run_dir / runlog.EVAL_STATS).exists()  # no greedy evaluation, no eval file
+    assert "eval" not in summary
 
 
 def test_an_env_actor_error_stops_the_run_and_says_why(start_run, tmp_path):

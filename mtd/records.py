@@ -67,8 +67,8 @@ class RecordError(ValueError):
 
 
 def num_steps(record: Mapping[str, np.ndarray]) -> int:
-    """Number of entries N of a record (T + 1 for T env steps)."""
-    return int(len(record["is_first"]))
+    """Env steps T of a record: its N entries less the reset entry."""
+    return int(len(record["is_first"])) - 1
 
 
 class EpisodeBuilder:

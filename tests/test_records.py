@@ -48,8 +48,8 @@ def test_builder_from_env_episode():
     assert len(b) == len(tasks)
     rec = b.finish(policy_version=3)
     assert validate(rec) == 22
-    n = num_steps(rec)
-    assert n == len(tasks) and rec["image"].shape == (n, 64, 64, 3)
+    n = len(rec["is_first"])
+    assert n == len(tasks) == num_steps(rec) + 1 and rec["image"].shape == (n, 64, 64, 3)
     assert rec["assigned"].tolist() == tasks
     np.testing.assert_array_equal(rec["task_reward"][1:], np.stack(rewards))
     assert rec["is_first"][0] and rec["is_last"][-1] and rec["is_terminal"][-1] == term

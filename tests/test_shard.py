@@ -66,7 +66,7 @@ def test_add_ids_counts_and_copies():
     ids = [shard.add(rec) for rec in recs]
     assert ids == [0, 1, 2, 3, 4]
     assert shard.num_episodes == 5 and shard.episode_ids() == ids
-    assert shard.num_steps == sum(len(r["is_first"]) for r in recs)
+    assert shard.num_steps == sum(len(r["is_first"]) - 1 for r in recs)  # env steps
     assert shard.num_tasks == 5 and shard.image_shape == (4, 4, 3)
     assert shard.nbytes == sum(a.nbytes for r in recs for a in r.values())
     stored = shard.episode(2)
@@ -84,7 +84,7 @@ def test_eviction_oldest_first_and_newest_kept():
         assert shard.add(rec) == i
         assert shard.num_steps <= 300 or shard.num_episodes == 1
         # What is kept is the longest suffix of inserts that fits.
-        lengths = [len(r["is_first"]) for r in recs[: i + 1]]
+        lengths = [len(r["is_first"]) - 1 for r in recs[: i + 1]]  # env steps
         keep = 1
         while keep < len(lengths) and sum(lengths[-keep - 1:]) <= 300:
             keep += 1
@@ -93,7 +93,7 @@ def test_eviction_oldest_first_and_newest_kept():
     big = episodes(1, seed=2, max_steps=400, p_death=0.0, p_complete=0.0)[0]
     assert len(big["is_first"]) == 401
     eid = shard.add(big)
-    assert shard.episode_ids() == [eid] and shard.num_steps == 401
+    assert shard.episode_ids() == [eid] and shard.num_steps == 400
     with pytest.raises(KeyError, match="episode 0 is not in this shard"):
         shard.episode(0)
 
@@ -105,7 +105,8 @@ def test_many_inserts_and_evictions_keep_tables_consistent():
         shard.add(random_episode(rng, k=3, max_steps=int(rng.integers(1, 50)), policy_version=i))
         if i % 50 == 0:
             shard.sample(4, 8, "all")
-    assert shard.num_steps == sum(len(shard.episode(e)["is_first"]) for e in shard.episode_ids())
+    assert shard.num_steps == sum(len(shard.episode(e)["is_first"]) - 1
+                                  for e in shard.episode_ids())
     batch = shard.sample(64, 8, "cpa")
     for row in range(64):
         rec = shard.episode(int(batch["episode"][row]))
@@ -635,11 +636,13 @@ def test_a_shard_filled_exactly_to_its_capacity_evicts_nothing():
     capacity"), not when the shard is exactly full."""
     shard = ReplayShard(30)
     for _ in range(3):
-        shard.add(fixed_episode([0] * 10, [], 3))  # 10 entries each
+        shard.add(fixed_episode([0] * 11, [], 3))  # 11 entries, 10 env steps each
     assert shard.num_steps == 30 and shard.episode_ids() == [0, 1, 2]
     assert shard.stats()["evicted"] == 0
-    shard.add(fixed_episode([0], [], 3))  # one entry more: the oldest goes
-    assert shard.episode_ids() == [1, 2, 3] and shard.num_steps == 21
+    shard.add(fixed_episode([0], [], 3))  # a reset entry alone is no step: nothing goes
+    assert shard.episode_ids() == [0, 1, 2, 3] and shard.num_steps == 30
+    shard.add(fixed_episode([0, 0], [], 3))  # one step more: the oldest goes
+    assert shard.episode_ids() == [1, 2, 3, 4] and shard.num_steps == 21
     assert shard.stats()["evicted"] == 1
 
 

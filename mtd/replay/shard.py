@@ -25,8 +25,8 @@ a pair without candidates is redrawn (:mod:`mtd.replay.sampler`). After
 from the enumerated pairs that have candidates (the same distribution), and if there are none
 the call raises ``ValueError``.
 
-Capacity: beyond ``capacity_steps`` entries the oldest episodes are evicted (their files
-deleted). The newest episode is always kept, so a single episode longer than the capacity
+Capacity: beyond ``capacity_steps`` env steps (T = N - 1 of each episode, design section 4;
+DreamerV2 counts the same) the oldest episodes are evicted (their files deleted). The newest episode is always kept, so a single episode longer than the capacity
 makes the shard exceed it until the next insert.
 
 The shard is not thread-safe (a Ray actor runs one method at a time).
@@ -87,7 +87,8 @@ class ReplayShard:
     """Finished episodes of one K, sampled as relabeled windows.
 
     Args:
-        capacity_steps: the most entries kept; oldest episodes are evicted beyond it.
+        capacity_steps: the most env steps kept (N - 1 per episode of N entries); oldest
+            episodes are evicted beyond it.
         directory: if given, every added episode is written there (one ``.mtde`` file per
             episode, atomically) and the episodes already there are reloaded in id order; ids
             continue after the largest file id. Unreadable files are skipped with a warning.
@@ -124,7 +125,7 @@ class ReplayShard:
 
     @property
     def num_steps(self) -> int:
-        """Entries stored (sum of N over episodes)."""
+        """Env steps stored (sum of T = N - 1 over episodes, one fewer than their entries)."""
         return self._num_steps
 
     @property
@@ -238,7 +239,7 @@ class ReplayShard:
             self._keys[key] = eid
         self._lens[pos] = arrays["is_first"].shape[0]
         self._a[pos], self._c[pos] = a, c
-        self._num_steps += int(self._lens[pos])
+        self._num_steps += int(self._lens[pos]) - 1  # env steps: the reset entry took none
         self._nbytes += ep.nbytes
         self._generation += 1
         self._lifetime["inserted"] += 1
@@ -248,7 +249,7 @@ class ReplayShard:
     def _evict_oldest(self) -> None:
         ep = self._eps[self._lo]
         self._eps[self._lo] = None
-        self._num_steps -= int(self._lens[self._lo])
+        self._num_steps -= int(self._lens[self._lo]) - 1
         self._nbytes -= ep.nbytes
         self._lo += 1
         self._generation += 1

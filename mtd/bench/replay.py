@@ -27,7 +27,7 @@ import tracemalloc
 import numpy as np
 
 from mtd.bench.common import argparser, check_minimums, check_seed, machine
-from mtd.records import REQUIRED
+from mtd.records import REQUIRED, num_steps
 from mtd.replay import STRATEGIES, ReplayShard
 
 __all__ = ["main", "synthetic_episode"]
@@ -94,7 +94,7 @@ def _episodes(rng, steps, k, image):
     records, total = [], 0
     while total < steps:
         records.append(synthetic_episode(rng, k, image))
-        total += len(records[-1]["is_first"])
+        total += num_steps(records[-1])  # env steps, as the shard counts them
     return records, total
 
 
@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
           f"  (load average {os.getloadavg()[0]:.2f})")
     rng = np.random.default_rng(args.seed)
     records, total = _episodes(rng, args.steps, args.tasks, args.image)
-    lengths = [len(r["is_first"]) for r in records]
+    lengths = [num_steps(r) for r in records]
     print(f"episodes: {len(records)}, {total} steps (mean length {np.mean(lengths):.0f}), "
           f"K={args.tasks}, images {args.image}x{args.image}x3")
 
@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     for rec in sub:  # the shard is full: every insert now evicts, and memory is reused
         shard.add(rec)
     steady_s = time.perf_counter() - t0
-    sub_steps = sum(len(r["is_first"]) for r in sub)
+    sub_steps = sum(num_steps(r) for r in sub)
     print(f"insert into a full shard (evicting, {len(sub)} episodes): "
           f"{sub_steps / steady_s:,.0f} steps/s")
     persist_records = records[: max(1, int(len(records) * args.persist_steps / total))] \
@@ -218,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     if persist_records:
         directory = tempfile.mkdtemp(prefix="mtd-bench-replay-")
         try:
-            steps = sum(len(r["is_first"]) for r in persist_records)
+            steps = sum(num_steps(r) for r in persist_records)
             disk = ReplayShard(steps, directory=directory)
             t0 = time.perf_counter()
             for rec in persist_records:

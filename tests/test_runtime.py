@@ -65,7 +65,7 @@ def test_shard_actor_weighting_and_the_learners_split(tmp_path, prioritize):
     for _ in range(10):
         batch, size = actor.sample(64, 5)
         episodes.append(decode(batch)["episode"])
-    assert size == {"steps": 105, "episodes": 2}
+    assert size == {"steps": 103, "episodes": 2}  # env steps: 4 + 99
     short = float(np.mean(np.concatenate(episodes) == 0))
     assert (0.4 < short < 0.6) if prioritize else (short < 0.05)  # 1/2 or 1/97
     assert _split(16, [size["episodes"], 0], rng) == [16, 0]

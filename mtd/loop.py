@@ -148,7 +148,7 @@ def train(cfg: Config, strategy, steps: int, seed: int = 0, agent=None,
     strategy = training_strategy(strategy)
     spec = env_spec(cfg)
     agent = agent if agent is not None else _make_agent(cfg, spec, seed)
-    shard = ReplayShard(cfg.replay.capacity, seed=seed)
+    shard = ReplayShard(cfg.replay.capacity, seed=seed, num_actions=spec["num_actions"])
     envs = [make_env(cfg.env, seed=s) for s in train_env_seeds(seed, cfg.run.envs_per_actor)]
     collector = Collector(envs, seed=seed)
     result = TrainResult()

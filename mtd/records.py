@@ -81,19 +81,27 @@ class EpisodeBuilder:
 
     ``obs`` is the env's observation dict (``image`` and one-hot ``task``); ``info`` carries
     ``task_rewards`` and ``task_completed`` (the step's info of :class:`MultiTaskCrafter`).
+    ``reset`` and ``step`` raise :class:`RecordError` for a ``task`` that is not a one-hot of
+    the episode's K tasks and for per-task vectors of another length; the step is not added.
     """
 
     def __init__(self):
         self._rows: dict[str, list] | None = None
+        self._k = 0  # tasks of the episode begun by reset()
 
     def __len__(self) -> int:
         return 0 if self._rows is None else len(self._rows["action"])
 
     def reset(self, obs: Mapping[str, Any], info: Mapping[str, Any] | None = None) -> None:
         task = np.asarray(obs["task"])
-        k = int(task.shape[-1])
+        k = int(task.shape[-1]) if task.ndim else 0
+        self._k = k
         self._rows = {key: [] for key in REQUIRED}
-        self._append(obs, 0, np.zeros(k, np.float32), np.zeros(k, bool), True, False)
+        try:
+            self._append(obs, 0, np.zeros(k, np.float32), np.zeros(k, bool), True, False)
+        except RecordError:
+            self._rows = None  # no episode begun: step() refuses until a good reset
+            raise
 
     def step(self, action: int, obs: Mapping[str, Any], info: Mapping[str, Any],
              terminated: bool) -> None:
@@ -115,9 +123,20 @@ class EpisodeBuilder:
 
     def _append(self, obs, action, reward, completed, first, terminal):
         rows = self._rows
+        k = self._k
+        task = np.asarray(obs["task"])
+        hot = np.flatnonzero(task)
+        if task.shape != (k,) or hot.size != 1 or task[hot[0]] != 1:
+            # argmax made an all-zero or multi-hot task a silent task 0 (or the first hot one)
+            raise RecordError(f"obs['task'] must be a one-hot vector of the episode's K={k} "
+                              f"tasks, got shape {task.shape} with {hot.size} nonzero entries")
+        for name, value in (("task_rewards", reward), ("task_completed", completed)):
+            if np.shape(value) != (k,):  # else finish() failed, naming no field, on the whole
+                raise RecordError(f"info[{name!r}] must have shape ({k},), one entry per task, "
+                                  f"got {np.shape(value)}")
         rows["image"].append(obs["image"])
         rows["action"].append(action)
-        rows["assigned"].append(int(np.argmax(obs["task"])))
+        rows["assigned"].append(int(hot[0]))
         rows["task_reward"].append(reward)
         rows["task_completed"].append(completed)
         rows["is_first"].append(first)
@@ -125,16 +144,21 @@ class EpisodeBuilder:
         rows["is_terminal"].append(terminal)
 
 
-def validate(record: Mapping[str, Any]) -> int:
+def validate(record: Mapping[str, Any], num_actions: int | None = None) -> int:
     """Checks a record against design section 4 and returns K, its number of tasks.
 
     Raises :class:`RecordError` naming the first offending field: a missing or unknown key, a
     wrong dtype or shape, a task completed twice, a non-finite reward, ``assigned`` out of
-    ``[0, K)``, inconsistent ``is_first`` / ``is_last`` flags, or a reset entry (index 0) with
-    an action, a reward or a completion.
+    ``[0, K)``, a negative ``action`` (or one of ``num_actions`` or more, when given),
+    inconsistent ``is_first`` / ``is_last`` flags, or a reset entry (index 0) with an action, a
+    reward or a completion.
     """
     if not isinstance(record, Mapping):
         raise RecordError(f"record must be a dict of arrays, got {type(record).__name__}")
+    odd = [key for key in record if not isinstance(key, str)]
+    if odd:  # decode() keeps bytes keys; sorting them with str ones raised a TypeError
+        raise RecordError(f"record has non-string field name(s) {odd!r}; valid: "
+                          f"{list(REQUIRED) + list(OPTIONAL)}")
     missing = [key for key in REQUIRED if key not in record]
     if missing:
         raise RecordError(f"record is missing field(s) {missing}; required: {list(REQUIRED)}")
@@ -146,7 +170,9 @@ def validate(record: Mapping[str, Any]) -> int:
         if not isinstance(record[key], np.ndarray):
             raise RecordError(f"field {key!r} must be a numpy array, got "
                               f"{type(record[key]).__name__}")
-    n = record["is_first"].shape[0] if record["is_first"].ndim else 0
+    # N is the entry count most fields agree on, so a field of another length is the one named
+    lengths = [record[key].shape[0] if record[key].ndim else 0 for key in REQUIRED]
+    n = max(set(lengths), key=lambda m: (lengths.count(m), m))
     if n < 1:
         raise RecordError("field 'is_first' must have at least one entry, shape (N,)")
     k = record["task_reward"].shape[-1] if record["task_reward"].ndim == 2 else 0
@@ -186,6 +212,13 @@ def validate(record: Mapping[str, Any]) -> int:
     if assigned.min() < 0 or assigned.max() >= k:
         bad = int(assigned[(assigned < 0) | (assigned >= k)][0])
         raise RecordError(f"field 'assigned' has task {bad} out of range [0, {k})")
+    actions = record["action"]
+    bad = (actions < 0) if num_actions is None else (actions < 0) | (actions >= num_actions)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        valid = "0 or more" if num_actions is None else f"[0, {num_actions})"
+        raise RecordError(f"field 'action' has action {int(actions[i])} at index {i}; valid "
+                          f"actions: {valid}")
     first = np.zeros(n, bool)
     first[0] = True
     if not np.array_equal(record["is_first"], first):

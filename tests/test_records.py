@@ -191,10 +191,37 @@ def _broken(**changes):
     ({"is_terminal": lambda r: r["is_terminal"].astype(np.int8)}, "is_terminal"),
     ({"policy_version": np.zeros(2, np.int64)}, "policy_version"),
     ({"action": [0] * 12}, "action"),
+    ({"action": lambda r: np.where(np.arange(12) == 5, -1, r["action"])}, "action"),
+    # N is what most fields agree on: a short is_first is named, not the image after it
+    ({"is_first": lambda r: r["is_first"][:-1]}, "is_first"),
+    ({"is_last": lambda r: r["is_last"][:-2]}, "is_last"),
 ])
 def test_validate_names_the_field(changes, field):
     with pytest.raises(RecordError, match=repr(field)):
         validate(_broken(**changes))
+
+
+def test_validate_refuses_actions_out_of_range_naming_index_and_range():
+    rec = random_record()
+    rec["action"][7] = -3
+    with pytest.raises(RecordError, match=r"'action' has action -3 at index 7; valid actions: "
+                                          r"0 or more"):
+        validate(rec)
+    rec["action"][7] = 17
+    assert validate(rec) == 5  # no upper bound unless given
+    with pytest.raises(RecordError, match=r"'action' has action 17 at index 7; valid actions: "
+                                          r"\[0, 17\)"):
+        validate(rec, num_actions=17)
+    assert validate(rec, num_actions=18) == 5
+
+
+def test_validate_refuses_non_string_field_names():
+    # decode() keeps bytes keys; sorting them beside str keys raised a TypeError
+    for key in (b"x", 3):
+        rec = random_record()
+        rec[key] = np.zeros(1)
+        with pytest.raises(RecordError, match="non-string field name"):
+            validate(rec)
 
 
 def test_validate_semantic_errors():
@@ -305,6 +332,40 @@ def test_builder_entries_follow_dreamers_convention():  # mutants R1, R3, R4, R5
     assert rec["is_last"].tolist() == [False, False, False, True]
     assert rec["is_terminal"].tolist() == [False, False, False, True]
     assert rec["image"][:, 0, 0, 0].tolist() == [0, 0, 2, 2]
+
+
+@pytest.mark.parametrize("task,match", [
+    (np.zeros(3, np.float32), "0 nonzero entries"),  # recorded as task 0 before
+    (np.array([0, 1, 1], np.float32), "2 nonzero entries"),  # as task 1
+    (np.array([0, 0.5, 0], np.float32), "1 nonzero entries"),
+    (np.eye(4, dtype=np.float32)[1], r"shape \(4,\)"),
+])
+def test_builder_refuses_a_task_that_is_not_one_hot(task, match):
+    b = EpisodeBuilder()
+    b.reset(_builder_obs(0))
+    obs = {"image": np.zeros((4, 4, 3), np.uint8), "task": task}
+    with pytest.raises(RecordError, match=r"obs\['task'\] must be a one-hot vector of the "
+                                          r"episode's K=3 tasks.*" + match):
+        b.step(1, obs, _builder_info([0, 0, 0], [False] * 3), False)
+    fresh = EpisodeBuilder()
+    with pytest.raises(RecordError, match="one-hot"):
+        fresh.reset(obs if task.shape == (3,) else {**obs, "task": np.zeros(3)})
+    with pytest.raises(RuntimeError, match="reset"):  # a refused reset begins no episode
+        fresh.step(1, _builder_obs(0), _builder_info([0, 0, 0], [False] * 3), False)
+
+
+@pytest.mark.parametrize("field", ["task_rewards", "task_completed"])
+def test_builder_names_a_per_task_vector_of_the_wrong_length(field):
+    # it failed at finish(), naming no field, with the whole episode lost
+    b = EpisodeBuilder()
+    b.reset(_builder_obs(0))
+    info = _builder_info([0, 0, 0], [False] * 3)
+    info[field] = info[field][:2]
+    with pytest.raises(RecordError, match=rf"info\['{field}'\] must have shape \(3,\), one "
+                                          r"entry per task, got \(2,\)"):
+        b.step(1, _builder_obs(0), info, False)
+    b.step(1, _builder_obs(0), _builder_info([0, 0, 0], [False] * 3), True)
+    assert validate(b.finish()) == 3  # the episode goes on without the refused step
 
 
 def test_builder_is_clear_after_finish():  # mutant R6

@@ -546,6 +546,54 @@ def test_truncated_file_is_skipped_with_a_warning(tmp_path, keep):
     assert shard.episode_ids() == [0, 1]
 
 
+def test_a_shard_with_num_actions_refuses_and_skips_other_actions(tmp_path):
+    # an action of 99 was stored and persisted; the learner then refused every batch with it
+    good = episodes(2, seed=18)
+    shard = ReplayShard(100_000, directory=tmp_path, num_actions=17)
+    shard.add(good[0])
+    bad = {key: value.copy() for key, value in good[1].items()}
+    bad["action"][3] = 17
+    before = sorted(os.listdir(tmp_path))
+    with pytest.raises(RecordError, match=r"record has action 17 at index 3 \(field 'action'\); "
+                                          r"this shard holds actions in \[0, 17\)"):
+        shard.add(bad)
+    with pytest.raises(RecordError, match="has action 17"):
+        shard.add_encoded(encode(bad))
+    assert shard.episode_ids() == [0] and sorted(os.listdir(tmp_path)) == before
+    bad["action"][3] = -1
+    with pytest.raises(RecordError, match=r"'action' has action -1 at index 3"):
+        ReplayShard(100).add(bad)  # negative actions without num_actions too
+    bad["action"][3] = 40
+    (tmp_path / "000000000001.mtde").write_bytes(encode(bad))
+    with pytest.warns(RuntimeWarning, match="has action 40 at index 3"):
+        reopened = ReplayShard(100_000, directory=tmp_path, num_actions=17)
+    assert reopened.episode_ids() == [0] and reopened.stats()["skipped_files"] == 1
+    assert ReplayShard(100_000, directory=tmp_path).episode_ids() == [0, 1]  # no bound given
+    for wrong in (0, -2, 1.5, True, "17"):
+        with pytest.raises(ValueError, match="num_actions must be a positive integer or None"):
+            ReplayShard(100, num_actions=wrong)
+
+
+def test_a_file_with_a_bytes_field_name_is_skipped(tmp_path):
+    # a valid checksum around a record with a bytes key: its TypeError stopped every reopen
+    import zlib
+
+    import msgpack
+
+    from mtd.records import _HEADER, _MAGIC, _VERSION, _default
+
+    _write_three(tmp_path)
+    record = dict(episodes(1, seed=19)[0])
+    record[b"x"] = np.zeros(1)
+    body = msgpack.packb(record, default=_default, use_bin_type=True)
+    (tmp_path / "000000000003.mtde").write_bytes(
+        _HEADER.pack(_MAGIC, _VERSION, zlib.crc32(body)) + body)
+    shard = _reload_expecting_skip(tmp_path, "000000000003.mtde", "non-string field name")
+    assert shard.episode_ids() == [0, 1, 2]
+    with pytest.raises(RecordError, match="non-string field name"):
+        shard.add_encoded((tmp_path / "000000000003.mtde").read_bytes())
+
+
 def test_invalid_record_and_other_k_files_are_skipped(tmp_path):
     _write_three(tmp_path)
     bad = episodes(1, seed=16)[0]

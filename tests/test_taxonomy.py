@@ -192,7 +192,7 @@ def test_event_helpers_refuse_bad_episodes(assigned, completed, match):
             call()
 
 
-@pytest.mark.parametrize("spec", ["bogus", "nr+NaFc", "PaFc+XyZw", "PaFc,NaFc", "+PaFc"])
+@pytest.mark.parametrize("spec", ["bogus", "PaFc+XyZw", "PaFc,NaFc", "+PaFc"])
 def test_unknown_strategy_lists_valid_names(spec):
     with pytest.raises(ValueError) as info:
         parse_strategy(spec)
@@ -201,6 +201,19 @@ def test_unknown_strategy_lists_valid_names(spec):
     for name in list(STRATEGIES) + list(VARIATIONS):
         assert name in msg
     assert "No Relabel" in msg and "'+'" in msg
+
+
+@pytest.mark.parametrize("spec,name,expands", [
+    ("nr+NaFc", "nr", "PaNc+PaFc"), ("PaFc+AC", "AC", "FaNc+NaFc+FaFc+PaNc+PaFc"),
+    (frozenset({"cpa"}), "cpa", "NaFc+FaFc+PaNc+PaFc")])
+def test_a_strategy_name_among_variations_is_not_called_unknown(spec, name, expands):
+    # it read "'nr' is not a strategy name or variation": it is one, in the wrong place
+    with pytest.raises(ValueError) as info:
+        parse_strategy(spec)
+    msg = str(info.value)
+    assert "unknown" not in msg and "not a strategy name" not in msg
+    assert f"the strategy name(s) {name!r} cannot go in a '+' set" in msg
+    assert f"{name!r} is {expands}" in msg and "No Relabel" in msg
 
 
 def test_an_empty_name_between_plus_signs_is_named():

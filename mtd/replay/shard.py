@@ -94,13 +94,21 @@ class ReplayShard:
             continue after the largest file id. Unreadable files are skipped with a warning.
         seed: seed of the shard's ``np.random.Generator``; the same seed and the same inserts
             give the same samples.
+        num_actions: if given, an episode with an action outside ``[0, num_actions)`` is
+            refused (a reloaded file skipped): the learner refuses every batch holding one.
     """
 
-    def __init__(self, capacity_steps: int, directory: str | Path | None = None, seed: int = 0):
+    def __init__(self, capacity_steps: int, directory: str | Path | None = None, seed: int = 0,
+                 num_actions: int | None = None):
         if isinstance(capacity_steps, bool) or not isinstance(capacity_steps, (int, np.integer)) \
                 or capacity_steps < 1:
             raise ValueError(f"capacity_steps must be a positive integer, got {capacity_steps!r}")
+        if num_actions is not None and (isinstance(num_actions, bool) or not isinstance(
+                num_actions, (int, np.integer)) or num_actions < 1):
+            raise ValueError(f"num_actions must be a positive integer or None, got "
+                             f"{num_actions!r}")
         self.capacity_steps = int(capacity_steps)
+        self.num_actions = None if num_actions is None else int(num_actions)
         self.directory = None if directory is None else Path(directory)
         self._rng = np.random.default_rng(seed)
         self._k: int | None = None
@@ -196,8 +204,8 @@ class ReplayShard:
         return self._add(decode(data), data)
 
     def _add(self, record: Mapping[str, np.ndarray], data: bytes | None) -> int:
-        k = validate(record)
-        self._check_compatible(k, record["image"].shape[1:], "record")
+        validate(record)
+        self._check_compatible(record, "record")
         episode_key = _key(record)
         if episode_key is not None and episode_key in self._keys:  # a retried add: stored
             return self._keys[episode_key]
@@ -212,9 +220,16 @@ class ReplayShard:
         self._insert(eid, arrays, _version(record), path, episode_key)
         return eid
 
-    def _check_compatible(self, k: int, image_shape: tuple[int, ...], what: str) -> None:
+    def _check_compatible(self, record: Mapping[str, np.ndarray], what: str) -> None:
+        """A validated record's actions against ``num_actions``, its K and images against
+        the stored episodes'."""
+        if self.num_actions is not None and record["action"].max() >= self.num_actions:
+            i = int(np.argmax(record["action"] >= self.num_actions))
+            raise RecordError(f"{what} has action {int(record['action'][i])} at index {i} (field "
+                              f"'action'); this shard holds actions in [0, {self.num_actions})")
         if self._k is None:
             return
+        k, image_shape = record["task_reward"].shape[1], record["image"].shape[1:]
         if k != self._k:
             raise RecordError(f"{what} has K={k} tasks but this shard holds episodes with "
                               f"K={self._k}; a shard holds one K")
@@ -284,8 +299,7 @@ class ReplayShard:
         for eid, path in files:
             try:
                 record = storage.read_episode(path)
-                self._check_compatible(record["task_reward"].shape[1], record["image"].shape[1:],
-                                       f"episode file {path}")
+                self._check_compatible(record, f"episode file {path}")
             except (RecordError, OSError) as exc:
                 self._lifetime["skipped_files"] += 1
                 warnings.warn(f"replay: skipping unreadable episode file {path}: {exc}",

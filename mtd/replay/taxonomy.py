@@ -124,6 +124,14 @@ def parse_strategy(spec: StrategySpec) -> frozenset[str]:
     if "" in tokens:  # 'PaFc++NaFc', a leading or trailing '+'; '' in a set
         where = "between '+' signs" if isinstance(spec, str) else "in the set"
         raise ValueError(f"unknown strategy {spec!r}: an empty name {where}; {_valid_text()}")
+    named = sorted({tok for tok in tokens if tok.lower() in STRATEGIES})
+    if named:  # a name inside a '+' set or a set of abbreviations is not unknown, just misplaced
+        parts = "; ".join(f"{tok!r} is "
+                          + "+".join(v for v in VARIATIONS if v in STRATEGIES[tok.lower()])
+                          for tok in named)
+        raise ValueError(f"strategy {spec!r}: the strategy name(s) "
+                         f"{', '.join(map(repr, named))} cannot go in a '+' set or a set of "
+                         f"variations; write the variations instead ({parts}); {_valid_text()}")
     unknown = sorted({tok for tok in tokens if tok.lower() not in _LOOKUP})
     if unknown:
         raise ValueError(f"unknown strategy {spec!r}: {', '.join(map(repr, unknown))} "

@@ -309,11 +309,12 @@ class ShardActor:
     shard reloads its episodes from disk."""
 
     def __init__(self, capacity: int, directory: str, strategy: str, seed: int,
-                 prioritize_ends: bool = False, index: int = 0, segment: int = 0):
+                 prioritize_ends: bool = False, index: int = 0, segment: int = 0,
+                 num_actions: int | None = None):
         self.strategy = parse_strategy(strategy)
         self.prioritize_ends = bool(prioritize_ends)
         self.shard = ReplayShard(capacity, directory=directory, seed=stream_seed(
-            SHARD_STREAM, seed, index, segment, _restart_nonce()))
+            SHARD_STREAM, seed, index, segment, _restart_nonce()), num_actions=num_actions)
 
     def add(self, data: bytes) -> int:
         """Stores one episode sent as ``mtd.records.encode(record)``; returns its id."""

@@ -163,7 +163,8 @@ def start_actors(cfg: Config, spec: dict, strategy: str, run_dir: Path, seed: in
     shard_cls = ray.remote(num_cpus=0, scheduling_strategy="SPREAD", **RESTART)(ShardActor)
     shards = [shard_cls.options(**name(f"shard-{i}")).remote(
                   per_shard, str(run_dir / runlog.REPLAY_DIR / f"shard_{i}"), strategy,
-                  seed, cfg.replay.prioritize_ends, index=i, segment=segment)
+                  seed, cfg.replay.prioritize_ends, index=i, segment=segment,
+                  num_actions=spec["num_actions"])
               for i in range(r.num_shards)]
     learner_opts = learner_options(r, ray.cluster_resources())
     gpu = learner_opts["num_gpus"] > 0

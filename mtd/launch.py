@@ -117,24 +117,6 @@ def _check_resumed_replay(stored, cfg) -> None:
                          f"{old_c} or more")
 
 
-_RUN_INFO_TYPES = {"strategy": str, "config_name": str, "seed": int, "steps": int,
-                   "config": dict}
-_KIND_NAMES = {str: "a string", int: "an integer", dict: "a mapping"}
-
-
-def _check_run_info(run_dir: Path, info: dict) -> None:
-    """A run.json that parses but holds the wrong kinds of values is refused in one line
-    (a string seed, a list config: they raised deep inside the resume)."""
-    for key, kind in _RUN_INFO_TYPES.items():
-        value = info.get(key)
-        if isinstance(value, bool) or not isinstance(value, kind):
-            raise UsageError(f"--resume {str(run_dir)!r}: {runlog.RUN_INFO}'s {key} is "
-                             f"{value!r}, not {_KIND_NAMES[kind]}")
-    if not 0 <= info["seed"] < MAX_SEED or info["steps"] <= 0:
-        raise UsageError(f"--resume {str(run_dir)!r}: {runlog.RUN_INFO}'s seed "
-                         f"{info['seed']} or steps {info['steps']} is out of range")
-
-
 def _same_strategy(given: str, stored: str) -> bool:
     """Two spellings of one strategy (``CPA`` and ``cpa``, ``PaFc+NaFc`` and ``NaFc+PaFc``)."""
     from mtd.report import canonical_strategy
@@ -172,9 +154,8 @@ def prepare(args: argparse.Namespace) -> dict:
             info = runlog.read_run_info(run_dir)
             state = runlog._read_json(run_dir / "state.json")  # the driver reads them once
             learner = runlog._read_json(run_dir / runlog.CHECKPOINT_DIR / "learner.json")
-        except runlog.RunDirError as exc:
+        except runlog.RunDirError as exc:  # run.json's values too (runlog.read_run_info)
             raise UsageError(f"--resume {str(run_dir)!r}: {exc}") from None
-        _check_run_info(run_dir, info)
         # the counters the driver reads once Ray is up: refused here, not as a traceback there
         for name, data, keys in (("state.json", state, ("env_steps", "updates")),
                                  ("learner.json", learner, ("updates",))):
@@ -207,6 +188,10 @@ def prepare(args: argparse.Namespace) -> dict:
                              "a resumed run stays in its directory; leave --logdir out")
         try:
             stored = config_from_dict(info["config"])
+        except ConfigError as exc:  # the stored config, not the user's --set
+            raise UsageError(f"--resume {str(run_dir)!r}: {runlog.RUN_INFO}'s config: "
+                             f"{exc}") from None
+        try:
             cfg = apply_overrides(stored, args.set)
         except ConfigError as exc:
             raise UsageError(str(exc)) from None
@@ -253,7 +238,8 @@ def prepare(args: argparse.Namespace) -> dict:
                              f"(no {runlog.RUN_INFO}; it holds {', '.join(stray[:3])}"
                              f"{', ...' if len(stray) > 3 else ''}); move it away or pick "
                              "another directory")
-    problem = steps_problem(steps, cfg)
+    problem = steps_problem(steps, cfg, "--steps" if args.steps is not None
+                            else f"the resumed run's budget ({runlog.RUN_INFO}'s steps)")
     if problem:
         raise UsageError(problem)
     address = args.address or os.environ.get("RAY_ADDRESS") or None
@@ -309,6 +295,15 @@ def _connect(address: str | None, cfg) -> bool:
                              "cannot run fp16; use run.precision auto, bf16 or fp32, or "
                              "run.device=cuda for a cluster that starts GPU nodes on demand")
         return False
+    need = cfg.run.num_env_actors + cfg.run.learner_cpus  # (CUDA: _check_embedded_device)
+    ray.init(address="local", num_cpus=max(need, os.cpu_count() or 1), include_dashboard=False,
+             log_to_driver=False)
+    return True
+
+
+def _check_embedded_device(cfg) -> None:
+    """The embedded Ray's learner runs on this machine: CUDA asked for must be here. Checked
+    before the run directory is locked (a refused resume left its launch.lock behind)."""
     if cfg.run.device == "cuda" or cfg.run.precision == "fp16":
         import torch
 
@@ -317,10 +312,6 @@ def _connect(address: str | None, cfg) -> bool:
             raise UsageError(f"{what}, but this machine has no CUDA GPU for the embedded Ray; "
                              "use run.device=auto or cpu (precision auto, bf16 or fp32), or "
                              "--address a cluster with GPU nodes")
-    need = cfg.run.num_env_actors + cfg.run.learner_cpus
-    ray.init(address="local", num_cpus=max(need, os.cpu_count() or 1), include_dashboard=False,
-             log_to_driver=False)
-    return True
 
 
 def _check_checkpoint(plan: dict, spec: dict) -> int:
@@ -363,6 +354,7 @@ def _lock_run_dir(plan: dict):
                 d.rmdir()
         raise UsageError(f"cannot create the run directory {str(plan['run_dir'])!r}: "
                          f"{exc.strerror or exc}") from None
+    plan["made_lock"] = not (run_dir / LOCK).exists()  # _unlock removes it again
     f = open(run_dir / LOCK, "a+")
     try:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -384,13 +376,13 @@ def _lock_run_dir(plan: dict):
 
 
 def _unlock(lock, plan: dict) -> None:
-    """Releases the lock of a launch that stops before its run starts: the lock file goes,
-    and so do the directories this launch made for the run (no run directory is left)."""
+    """Releases the lock of a launch that stops before its run starts: the lock file goes when
+    this launch made it, and so do the directories it made for the run (no run directory is
+    left; a refused resume leaves its run directory as it was)."""
     lock.close()
-    if not plan.get("made_dirs"):
-        return
-    (plan["run_dir"] / LOCK).unlink(missing_ok=True)
-    for d in plan["made_dirs"]:
+    if plan.get("made_lock"):
+        (plan["run_dir"] / LOCK).unlink(missing_ok=True)
+    for d in plan.get("made_dirs") or ():
         try:
             d.rmdir()
         except OSError:
@@ -426,6 +418,8 @@ def main(argv: list[str] | None = None) -> int:
         if plan["resume"]:
             _check_resumed_env(plan, spec)
             plan["checkpoint_updates"] = _check_checkpoint(plan, spec)
+        if not plan["address"]:
+            _check_embedded_device(plan["cfg"])
         for line in plan["warnings"]:
             print(line, file=sys.stderr)
         lock = _lock_run_dir(plan)  # before Ray starts, which takes seconds to minutes

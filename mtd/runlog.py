@@ -441,7 +441,35 @@ def read_run_info(run_dir: str | os.PathLike) -> dict:
     missing = [key for key in RUN_INFO_KEYS if key not in info]
     if missing:
         raise RunDirError(f"{Path(run_dir) / RUN_INFO} lacks key(s) {missing}")
+    problem = _run_info_problem(info)
+    if problem:  # a string seed, a list config: they raised deep in a resume, sweep or report
+        raise RunDirError(f"{Path(run_dir) / RUN_INFO}'s {problem}")
     return info
+
+
+_RUN_INFO_TYPES = {"strategy": str, "config_name": str, "seed": int, "steps": int,
+                   "config": dict, "task_names": list}
+_KIND_NAMES = {str: "a string", int: "an integer", dict: "a mapping", list: "a list"}
+
+
+def _run_info_problem(info: Mapping) -> str | None:
+    """What is wrong with a parsed run.json's values (None when nothing): the kinds of its
+    keys, the seed's and budget's ranges, a strategy that does not parse."""
+    from mtd.replay import training_strategy
+
+    for key, kind in _RUN_INFO_TYPES.items():
+        value = info[key]
+        if isinstance(value, bool) or not isinstance(value, kind):
+            return f"{key} is {value!r}, not {_KIND_NAMES[kind]}"
+    if not all(isinstance(name, str) for name in info["task_names"]):
+        return f"task_names is {info['task_names']!r}, not a list of task names"
+    if not 0 <= info["seed"] < 2**32 or info["steps"] <= 0:
+        return f"seed {info['seed']} or steps {info['steps']} is out of range"
+    try:
+        training_strategy(info["strategy"])
+    except ValueError as exc:
+        return f"strategy {info['strategy']!r} is not one: {' '.join(str(exc).split())}"
+    return None
 
 
 def is_run_dir(path: str | os.PathLike) -> bool:

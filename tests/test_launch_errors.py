@@ -470,3 +470,75 @@ def test_fp16_on_a_cluster_without_gpus_is_refused_after_connecting(monkeypatch,
     else:
         assert launch._connect("10.0.0.1:6379", cfg) is False
         assert [c[0] for c in calls] == ["init"]
+
+
+def _tree(path):
+    """Every file under ``path`` with its bytes and mtime, and the directories' mtimes."""
+    return sorted((str(p.relative_to(path)), p.stat().st_mtime_ns,
+                   p.read_bytes() if p.is_file() else None) for p in [path, *path.rglob("*")])
+
+
+def test_a_resume_whose_run_json_strategy_is_damaged_is_refused_and_touches_nothing(
+        clean_env, capsys):
+    """A run.json strategy of 'bogus' passed every check: the driver rewrote run.json and
+    removed summary.json, then the shards failed after Ray had started."""
+    import json
+
+    run = _test_run(clean_env)
+    info = json.loads((run / "run.json").read_text())
+    (run / "run.json").write_text(json.dumps({**info, "strategy": "bogus"}))
+    (run / "summary.json").write_text("{}")
+    before = _tree(run)
+    assert launch.main(["--resume", str(run)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "run.json's strategy 'bogus' is not one" in err, err
+    import ray
+
+    assert _tree(run) == before and not ray.is_initialized()
+
+
+def test_a_resume_refused_after_the_lock_leaves_the_run_directory_as_it_was(clean_env, capsys,
+                                                                           monkeypatch):
+    """A resume refused once it held the lock left a launch.lock the run did not have."""
+    run = _test_run(clean_env)
+    before = _tree(run)
+
+    def refuse(address, cfg):
+        assert (run / launch.LOCK).is_file()
+        raise launch.UsageError("could not connect")
+
+    monkeypatch.setattr(launch, "_connect", refuse)
+    assert launch.main(["--resume", str(run)]) == 2
+    assert "could not connect" in capsys.readouterr().err
+    assert [entry[0] for entry in _tree(run)] == [entry[0] for entry in before]
+    (run / launch.LOCK).write_text("pid 1 on earlier\n")  # a lock the run had is kept
+    assert launch.main(["--resume", str(run)]) == 2
+    assert (run / launch.LOCK).is_file()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_a_resume_asking_for_cuda_here_is_refused_before_the_lock(clean_env, capsys):
+    run = _test_run(clean_env)
+    before = _tree(run)
+    assert launch.main(["--resume", str(run), "--set", "run.device=cuda"]) == 2
+    assert "run.device is cuda, but this machine has no CUDA GPU" in capsys.readouterr().err
+    assert _tree(run) == before
+
+
+def test_a_resume_names_run_json_for_its_stored_config_and_budget(clean_env, capsys):
+    """Errors in what the run stored read as the user's own: 'unknown config key' with no
+    --set given, '--steps 3000 must be at least ...' with no --steps given."""
+    import json
+
+    run = _test_run(clean_env)
+    info = json.loads((run / "run.json").read_text())
+    bad = {**info, "config": {**info["config"], "model": {**info["config"]["model"], "foo": 1}}}
+    (run / "run.json").write_text(json.dumps(bad))
+    assert launch.main(["--resume", str(run)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "run.json's config: unknown config key 'model.foo'" in err, err
+    (run / "run.json").write_text(json.dumps(info))
+    assert launch.main(["--resume", str(run), "--set", "replay.prefill=5000"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "the resumed run's budget (run.json's steps) 3000 must be at least 5010" in err, err
+    assert "--steps" not in err

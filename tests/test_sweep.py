@@ -486,3 +486,28 @@ def test_a_report_that_cannot_be_written_leaves_the_sweeps_result(tmp_path):
     lines = []
     sweep._report([spec], tmp_path, 1000, lines.append)
     assert len(lines) == 1 and lines[0].startswith("sweep: report failed: "), lines
+
+
+@pytest.mark.parametrize("key,value,match", [
+    ("seed", "x", "run.json's seed is 'x', not an integer"),
+    ("steps", None, "run.json's steps is None, not an integer"),
+    ("config", [1], "run.json's config is [1], not a mapping"),
+    ("strategy", "bogus", "run.json's strategy 'bogus' is not one"),
+])
+def test_a_run_json_with_wrong_values_stops_the_sweep_with_its_error(tmp_path, key, value,
+                                                                       match):
+    """They raised ValueError, TypeError and AttributeError tracebacks (exit 1)."""
+    import json
+
+    import re
+
+    from mtd.config import load_config
+    from mtd.sweep import RunSpec, SweepError, run_state
+
+    spec = RunSpec("cpa", 0, tmp_path / "cpa-seed0")
+    runlog.write_run_info(spec.path, runlog.make_run_info("cpa", 0, load_config("test"), "test",
+                                                          1000))
+    info = json.loads((spec.path / "run.json").read_text())
+    (spec.path / "run.json").write_text(json.dumps({**info, key: value}))
+    with pytest.raises(SweepError, match=re.escape(match)):
+        run_state(spec, 1000, "test", {})

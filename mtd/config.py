@@ -164,6 +164,13 @@ def _all_keys() -> list[str]:
 
 
 def _unknown(key: str) -> ConfigError:
+    sections = list(_fields(Config))
+    bare = "." not in key and [k for k in _all_keys() if k.split(".", 1)[1] == key]
+    if "." not in key and not bare:  # a top-level name: a section, misspelt ('modle', 'rn')
+        close = difflib.get_close_matches(key, sections, n=2, cutoff=0.4)
+        hint = f"; did you mean section {' or '.join(map(repr, close))}?" if close else ""
+        return ConfigError(f"unknown config section {key!r}{hint} (sections: "
+                           f"{', '.join(sections)}; keys are section.name)")
     close = difflib.get_close_matches(key, _all_keys(), n=3, cutoff=0.5)
     if not close:  # a bare key that exists in some section
         close = [k for k in _all_keys() if k.split(".", 1)[1] == key.split(".")[-1]]
@@ -295,8 +302,9 @@ def apply_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
         key, _, text = item.partition("=")
         try:
             value = yaml.load(text, Loader=_NumberLoader) if text.strip() else text
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"override {item!r}: value is not valid YAML ({exc})") from None
+        except yaml.YAMLError as exc:  # PyYAML's message spans lines: one line here
+            raise ConfigError(f"override {item!r}: value is not valid YAML "
+                              f"({' '.join(str(exc).split())})") from None
         _set(cfg, key.strip(), value)
     _check(cfg)
     return cfg
@@ -308,7 +316,13 @@ def resolve_config(name_or_path: str | Path) -> Path:
     path = Path(name_or_path)
     if str(name_or_path) in PRESETS and path.suffix == "" and path.name == str(name_or_path):
         return CONFIG_DIR / f"{name_or_path}.yaml"
+    if not str(name_or_path).strip():
+        raise ConfigError(f"config name is empty: give a preset name ({', '.join(PRESETS)}) "
+                          "or a path to a .yaml file")
     if path.suffix in (".yaml", ".yml") or path.exists():
+        if path.is_dir():
+            raise ConfigError(f"config {str(path)!r} is a directory, not a YAML file (presets: "
+                              f"{', '.join(PRESETS)})")
         if not path.is_file():
             raise ConfigError(f"config file {str(path)!r} does not exist (presets: "
                               f"{', '.join(PRESETS)})")
@@ -377,17 +391,21 @@ def _load_file(name_or_path: str | Path, seen: tuple) -> Config:
 
 
 _INT, _FLOAT = "tag:yaml.org,2002:int", "tag:yaml.org,2002:float"
+_BOOL = "tag:yaml.org,2002:bool"
 
 
 class _NumberLoader(yaml.SafeLoader):
-    """YAML's safe loader with YAML 1.2's numbers: PyYAML follows YAML 1.1, which reads
-    ``0100`` as octal 64 and ``1:30`` as base-60 90, silently. Here those stay strings, and
-    :func:`_coerce` reads ``0100`` as 100 (YAML 1.2) and refuses ``1:30``."""
+    """YAML's safe loader with YAML 1.2's numbers and booleans: PyYAML follows YAML 1.1,
+    which reads ``0100`` as octal 64, ``1:30`` as base-60 90 and ``yes`` / ``no`` / ``on`` /
+    ``off`` as booleans, silently. Here those stay strings: :func:`_coerce` reads ``0100`` as
+    100 (YAML 1.2) and refuses ``1:30``, and a boolean key takes only true / false."""
 
 
 _NumberLoader.yaml_implicit_resolvers = {
-    ch: [(tag, rx) for tag, rx in resolvers if tag not in (_INT, _FLOAT)]
+    ch: [(tag, rx) for tag, rx in resolvers if tag not in (_INT, _FLOAT, _BOOL)]
     for ch, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+_NumberLoader.add_implicit_resolver(
+    _BOOL, re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF"))
 _NumberLoader.add_implicit_resolver(
     _INT, re.compile(r"^(?:[-+]?(?:0|[1-9][0-9_]*)|[-+]?0x[0-9a-fA-F_]+|[-+]?0b[01_]+)$"),
     list("-+0123456789"))
@@ -467,6 +485,13 @@ def _range_text(low, high, low_in, high_in) -> str:
     return f"in {'[' if low_in else '('}{low}, {high}{']' if high_in else ')'}"
 
 
+INT_LIMIT = 2**31  # every integer key is below it: beyond, torch and numpy overflow C ints
+# counts that size an allocation or a cluster on their own: 1e9 actors reached ray.init, an
+# area of 100000 x 100000 cells allocated 37 GiB in the env check before anything started
+_UPPER = {"env.area": 4096, "env.size": 4096, "env.tiny_grid": 4096,
+          "run.num_env_actors": 4096, "run.envs_per_actor": 4096, "run.num_shards": 4096}
+
+
 def _check_ranges(cfg: Config) -> None:
     for section in _fields(Config):
         for f in dataclasses.fields(getattr(cfg, section)):
@@ -474,6 +499,14 @@ def _check_ranges(cfg: Config) -> None:
             if isinstance(value, float) and not math.isfinite(value):
                 raise ConfigError(f"config key '{section}.{f.name}' must be a finite number, "
                                   f"got {value!r}")
+            items = value if isinstance(value, (list, tuple)) else (value,)
+            key = f"{section}.{f.name}"
+            limit = _UPPER.get(key, INT_LIMIT - 1)
+            if any(isinstance(v, int) and not isinstance(v, bool) and abs(v) > limit
+                   for v in items):
+                each = " in each entry" if items is value else ""
+                raise ConfigError(f"config key {key!r} must be at most {limit:,}{each}, got "
+                                  f"{list(value) if items is value else value!r}")
     for key, low, high, low_in, high_in in _RANGES:
         section, name = key.split(".")
         value = getattr(getattr(cfg, section), name)

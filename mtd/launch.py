@@ -212,7 +212,7 @@ def prepare(args: argparse.Namespace) -> dict:
         # a custom set without PaFc: one line, not Python's warning format, once every check
         # has passed (main prints them; a refused launch prints its error only)
         warned = [f"warning: {w.message}" for w in caught]
-        config_name = str(args.config or DEFAULT_CONFIG)
+        config_name = str(DEFAULT_CONFIG if args.config is None else args.config)
         try:
             cfg = load_config(config_name, args.set)
         except ConfigError as exc:
@@ -400,8 +400,8 @@ def _check_networks(cfg, spec: dict) -> None:
     try:
         with torch.device("meta"):
             build_networks(cfg, spec["num_tasks"], spec["num_actions"], spec["image_shape"])
-    except ValueError as exc:
-        raise UsageError(f"the config's model: {exc}") from None
+    except (ValueError, RuntimeError, OverflowError) as exc:  # RuntimeError: sizes too big
+        raise UsageError(f"the config's model: {' '.join(str(exc).split())[:300]}") from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -412,8 +412,8 @@ def main(argv: list[str] | None = None) -> int:
 
         try:
             spec = env_spec(plan["cfg"])  # builds an env: its own checks (size for the room)
-        except ValueError as exc:
-            raise UsageError(f"the config's env: {exc}") from None
+        except (ValueError, OverflowError, MemoryError) as exc:
+            raise UsageError(f"the config's env: {' '.join(str(exc).split())}") from None
         _check_networks(plan["cfg"], spec)
         if plan["resume"]:
             _check_resumed_env(plan, spec)

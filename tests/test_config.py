@@ -133,7 +133,8 @@ def test_file_errors(tmp_path):
     ("run:\n  train_every: 2\nreplay:\n  batch: 4\nrun:\n  num_shards: 3\n",
      "key 'run' appears twice in one mapping .* line 5"),
     ("run:\n  train_every: 2\n  train_every: 3\n", "key 'train_every' appears twice"),
-    ("modle: {}\n", "unknown config key 'modle'"),  # an empty unknown section passed
+    ("modle: {}\n", "unknown config section 'modle'; did you mean section 'model'"),  # passed
+    ("rn: {}\n", "unknown config section 'rn'; did you mean section 'run'"),  # named no match
     ("[]\n", "must hold a mapping of sections, got \\[\\]"),  # these three read as {}
     ("false\n", "must hold a mapping of sections, got False"),
     ("0\n", "must hold a mapping of sections, got 0"),
@@ -307,6 +308,58 @@ def test_range_boundaries():  # mutants C1, C3 (killed today only by the message
     assert load_config("test", ["behavior.horizon=2"]).behavior.horizon == 2
     with pytest.raises(ConfigError, match="ratio_tolerance"):
         load_config("test", ["run.ratio_tolerance=1"])
+
+
+@pytest.mark.parametrize("override,match", [
+    ("model.deter=1e10", "'model.deter' must be at most 2,147,483,647, got 10000000000"),
+    ("replay.batch=1e30", "'replay.batch' must be at most 2,147,483,647, got 1000000000000"),
+    ("model.encoder_kernels=[4,4,4,99999999999]",
+     r"'model.encoder_kernels' must be at most 2,147,483,647 in each entry, got \[4, 4, 4, 9"),
+    ("env.area=[100000,100000]", r"'env.area' must be at most 4,096 in each entry"),
+    ("run.num_env_actors=1e30", "'run.num_env_actors' must be at most 4,096, got 1"),
+])
+def test_integers_too_large_to_run_are_config_errors(override, match):
+    """They gave C++ overflow tracebacks, a 37 GiB allocation in the env check, or reached
+    ray.init with 1e30 CPUs."""
+    with pytest.raises(ConfigError, match=match):
+        load_config("test", [override])
+    assert load_config("test", ["env.area=[4096,4096]", "run.num_env_actors=4096",
+                                "replay.capacity=2147483647"]).env.area == (4096, 4096)
+
+
+def test_a_value_that_is_not_yaml_is_named_in_one_line():
+    with pytest.raises(ConfigError) as info:
+        load_config("test", ["model.deter=[1"])
+    msg = str(info.value)
+    assert "\n" not in msg and msg.startswith("override 'model.deter=[1': value is not valid YAML")
+
+
+def test_an_empty_config_name_or_a_directory_is_named(tmp_path):
+    with pytest.raises(ConfigError, match="config name is empty"):
+        load_config("")
+    (tmp_path / "d.yaml").mkdir()
+    for path in (tmp_path, tmp_path / "d.yaml"):  # it said: does not exist
+        with pytest.raises(ConfigError, match="is a directory, not a YAML file"):
+            load_config(path)
+
+
+@pytest.mark.parametrize("override,match", [
+    ("replay.batch=yes", "'replay.batch' expects int, got 'yes'"),  # it said: got True
+    ("model.act=off", "'model.act' must be one of elu, relu, silu; got 'off'"),  # got False
+    ("run.compile=on", "'run.compile' expects bool, got 'on'"),  # taken as True, silently
+    ("replay.prioritize_ends=no", "'replay.prioritize_ends' expects bool, got 'no'"),
+])
+def test_booleans_are_yaml_1_2_true_and_false_only(override, match, tmp_path):
+    with pytest.raises(ConfigError, match=match):
+        load_config("test", [override])
+    key, _, text = override.partition("=")
+    section, name = key.split(".")
+    f = tmp_path / "b.yaml"
+    f.write_text(f"{section}:\n  {name}: {text}\n")  # files alike
+    with pytest.raises(ConfigError, match=match):
+        load_config(f)
+    for text, want in (("true", True), ("False", False), ("TRUE", True)):
+        assert load_config("test", [f"run.compile={text}"]).run.compile is want
 
 
 def test_a_config_file_that_is_not_utf8_text_is_a_config_error(tmp_path):

@@ -53,6 +53,11 @@ CASES = [
      r"the config's model: image shape \(32, 32, 3\) is too small for encoder kernels"),
     (["--strategy", "cpa", "--config", "test", "--set", "model.decoder_kernels=[5,6,6]"],
      r"the config's model: decoder kernels \[5, 6, 6\] give 32x32 images, not 64x64"),
+    # sizes torch cannot hold, even on the meta device (a C++ traceback, exit 1)
+    (["--strategy", "cpa", "--config", "test", "--set", "model.deter=2000000000"],
+     "the config's model: Storage size calculation overflowed"),
+    (["--strategy", "cpa", "--set", "model.deter=1e30"],
+     "'model.deter' must be at most 2,147,483,647"),
 ]
 if not torch.cuda.is_available():  # the embedded Ray of a GPU-less machine cannot host it
     CASES.append((["--strategy", "cpa", "--config", "test", "--set", "run.device=cuda"],

@@ -2,6 +2,8 @@
 
 import asyncio
 
+import pytest
+
 from mtd.runtime.coordinator import Coordinator
 
 
@@ -166,3 +168,30 @@ def test_episode_lines_carry_the_env_step_they_were_reported_at():
         return c.drain_episodes()
 
     assert [line["env_step"] for line in asyncio.run(scenario())] == [8, 12, 12]
+
+
+@pytest.mark.parametrize("budget", [1000, 1001, 1004])
+def test_episodes_ended_within_a_budget_that_is_no_multiple_of_the_grant_unit_are_scored(budget):
+    """One actor of 8 envs taking chunks of 16 x 8 steps, an episode every 40 steps: with a
+    budget of 1001 the final grant reached 1008, and the episodes at 960 and 1000, reported
+    after it, were stamped 1008 and cut from the scores (runlog.filter_stats)."""
+    from mtd import runlog
+
+    async def scenario():
+        c = Coordinator(train_every=5, prefill=0, budget=budget, tolerance=0.5)
+        taken, lines = 0, []
+        while (granted := await c.acquire_steps(128, 8)) > 0:
+            for _ in range(granted // 8):
+                taken += 8
+                if taken % 40 == 0:
+                    line = {"length": 40, "reward": 0.0, "ended": taken}
+                    await c.report_episodes([line])
+                    lines.append(line)
+                    c.limiter.updates = c.limiter.target_updates()  # a learner keeping up
+        return taken, lines
+
+    taken, lines = asyncio.run(scenario())
+    assert taken == -(-budget // 8) * 8  # the grants pass the budget by less than 8
+    assert all(line["env_step"] <= budget for line in lines)
+    within = [line for line in lines if line["ended"] <= budget]
+    assert runlog.filter_stats(lines, budget) == within == lines[:25]

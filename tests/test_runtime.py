@@ -427,9 +427,10 @@ def test_cluster_run(cluster, tmp_path):
     assert sorted(summary["env_actor_nodes"]) == sorted(workers)  # one env actor per worker
     assert all(n > 0 for n in summary["replay_episodes_per_shard"])  # every shard got data
     assert all(v > 0 for v in summary["policy_versions"])  # actors ran the learner's policy
-    # scored up to the budget, as the report and the sweep score (Crafter's cut): the grants
-    # pass the budget by less than a grant unit, and episodes ending there are not counted
+    # scored up to the budget, as the report and the sweep score (Crafter's cut); the grants
+    # pass the budget by less than a grant unit, and no line is stamped past it
     assert summary["episodes"] == len([l for l in lines if l["env_step"] <= steps]) > 0
+    assert max(l["env_step"] for l in lines) <= steps
     assert summary["replay_per_variation"]["PaFc"] + summary["replay_per_variation"]["PaNc"] > 0
     assert {"overall_score", "assigned_score", "overall_rates"} <= set(summary)
     assert max(line["policy_version"] for line in lines) > 0

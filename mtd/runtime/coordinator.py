@@ -165,8 +165,12 @@ class Coordinator:
         GPU to wait for, a big model to build) let the env actors spend the budget at random.
         An eval line does not: on a resume with an empty replay and env steps ahead of the
         checkpoint, it would have held the env actors while the learner waited for data."""
+        # the steps granted so far, at most the budget: the final grant, rounded up to an
+        # actor's env count, passes a budget that is not a multiple of it by fewer steps than
+        # that, and every line stamped after it (episodes of all the actors' last chunks,
+        # ended within the budget) was cut from the scores as ending past it
         for line in lines:
-            line["env_step"] = self.limiter.inserts
+            line["env_step"] = min(self.limiter.inserts, self.limiter.budget)
         self._episodes.extend(lines)
         self._episodes_total += len(lines)
         if not self.limiter.ready and any(line.get("mode") != "eval" for line in lines):

@@ -251,16 +251,23 @@ def _runs_section(runs: Sequence[RunData], steps: int | None) -> list[str]:
     if empty:
         out += ["", f"Runs without training episodes yet (left out of the tables): "
                     f"{', '.join(empty)}."]
-    configs = {}
+    # the configs themselves, not their names: two `paper` runs with other --set values are
+    # unlike, `paper` and `configs/paper.yaml` alike (until the twenty-second session the
+    # names were compared, which missed the one and flagged the other)
+    configs: dict[str, list[dict]] = {}
     for r in runs:
-        configs.setdefault(r.strategy, set()).add(r.info.get("config_name", ""))
-    mixed = [s for s, c in configs.items() if len(c) > 1]
+        configs.setdefault(r.strategy, []).append(_flat_config(r.info.get("config")))
+    differing = {s: _differing_keys(c) for s, c in configs.items()}
+    mixed = [f"{s} ({', '.join(keys[:4])}{', ...' if len(keys) > 4 else ''})"
+             for s, keys in differing.items() if keys]
     if mixed:
-        out += ["", f"**Warning**: strategies {', '.join(mixed)} mix runs of different "
-                    "configs; their means compare unlike runs."]
+        out += ["", f"**Warning**: strategies {'; '.join(mixed)} mix runs of different "
+                    "configs (the keys named differ between their runs); their means compare "
+                    "unlike runs."]
     budgets, seeds = {}, {}
-    for r in runs:
-        budgets.setdefault(r.strategy, set()).add(int(r.info.get("steps", 0)))
+    for r in runs:  # the budget each run is scored over: its own, or --steps below it
+        budget = int(r.info.get("steps", 0))
+        budgets.setdefault(r.strategy, set()).add(min(budget, steps) if steps else budget)
         seeds.setdefault(r.strategy, []).append(r.seed)
     mixed = [s for s, b in budgets.items() if len(b) > 1]
     if mixed:
@@ -272,6 +279,21 @@ def _runs_section(runs: Sequence[RunData], steps: int | None) -> list[str]:
         out += ["", f"**Warning**: strategies {', '.join(repeated)} hold several runs of one "
                     "seed; they count as separate seeds in the means and deviations."]
     return out
+
+
+def _flat_config(config) -> dict:
+    """``{"section.key": value}`` of a run.json config (``{}`` for a run without one)."""
+    if not isinstance(config, dict):
+        return {}
+    return {f"{section}.{key}": value for section, keys in config.items()
+            if isinstance(keys, dict) for key, value in keys.items()}
+
+
+def _differing_keys(configs: Sequence[dict]) -> list[str]:
+    """The keys whose values are not the same in all of ``configs``, sorted."""
+    keys = set().union(*configs) if configs else set()
+    return sorted(k for k in keys if len({json.dumps(c.get(k), sort_keys=True)
+                                          for c in configs}) > 1)
 
 
 def _scores_section(agg: dict, title: str, what: str) -> list[str]:

@@ -370,6 +370,34 @@ def test_failed_runs_and_mixed_budgets_or_seeds_are_marked(tmp_path):
     assert "nr mix runs of different budgets" not in md
 
 
+def test_the_mixed_config_warning_compares_configs_not_their_names(tmp_path):
+    """Two `paper` runs of other --set values were averaged without a word, while `paper`
+    and `configs/paper.yaml` (one file) got a warning."""
+    write_synthetic_run(tmp_path / "a", "cpa", 0, 5, config_name="paper",
+                        config={"run": {"train_every": 5}, "replay": {"batch": 16}})
+    write_synthetic_run(tmp_path / "b", "cpa", 1, 5, config_name="paper",
+                        config={"run": {"train_every": 10}, "replay": {"batch": 16}})
+    write_synthetic_run(tmp_path / "c", "nr", 0, 5, config_name="paper")
+    write_synthetic_run(tmp_path / "d", "nr", 1, 5, config_name="configs/paper.yaml")
+    report.write_report([tmp_path / n for n in "abcd"], tmp_path / "out", curves="none")
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "strategies cpa (run.train_every) mix runs of different configs" in md, md
+    assert "nr (" not in md
+
+
+def test_runs_of_other_budgets_cut_at_one_steps_get_no_budget_warning(tmp_path):
+    """With --steps at or below every budget the runs are scored over one budget; the
+    warning still told the user to pass --steps."""
+    write_synthetic_run(tmp_path / "a", "cpa", 0, 5, steps=200_000)
+    write_synthetic_run(tmp_path / "b", "cpa", 1, 5, steps=1_000_000)
+    report.write_report([tmp_path / "a", tmp_path / "b"], tmp_path / "out", curves="none",
+                        steps=200_000)
+    assert "mix runs of different budgets" not in (tmp_path / "out" / "report.md").read_text()
+    report.write_report([tmp_path / "a", tmp_path / "b"], tmp_path / "out2", curves="none",
+                        steps=500_000)  # 200k and 500k: unlike
+    assert "cpa mix runs of different budgets" in (tmp_path / "out2" / "report.md").read_text()
+
+
 def test_evaluation_episodes_are_cut_at_the_step_limit_too(tmp_path):
     """RP7 (report docstring / load_run: a run is scored over the episodes that ended by
     ``steps``; summary.json cuts its eval block the same way)."""

@@ -71,14 +71,15 @@ def strategy_rates(strategy: str) -> np.ndarray:
 
 def write_synthetic_run(run_dir, strategy: str, seed: int, episodes: int, *, steps: int = 0,
                         finished: bool = True, eval_episodes: int = 0, length: int = 150,
-                        config_name: str = "test"):
+                        config_name: str = "test", config: dict | None = None):
     """A run directory as mtd.launch writes it; returns the records' summaries (train)."""
     run_dir = Path(run_dir)
     rng = np.random.default_rng(zlib.crc32(f"{strategy}-{seed}".encode()))
     p = strategy_rates(strategy) * (1 + 0.3 * rng.standard_normal())
     p = np.clip(p, 0, 0.5)
+    config = {"run": {"train_every": 5}} if config is None else config
     runlog.write_run_info(run_dir, runlog.make_run_info(
-        strategy, seed, {"run": {"train_every": 5}}, config_name, steps or 10**9, TASKS))
+        strategy, seed, config, config_name, steps or 10**9, TASKS))
     summaries = []
     env_step = 0
     with runlog.StatsWriter(run_dir / runlog.STATS) as w:

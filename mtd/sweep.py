@@ -25,6 +25,7 @@ resumes them. The sweep ends by writing the report (``mtd.report``) to ``LOGDIR/
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import importlib.util
 import math
@@ -338,12 +339,20 @@ def run_sweep(strategies: Sequence[str] | str, seeds: int | Sequence[int], steps
                 spec = queue.pop(0)
                 cmd = launch_command(spec, launch, steps, str(config), address, overrides)
                 logfile = logs / f"{spec.name}.log"
-                with open(logfile, "a") as f:
-                    f.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {shlex.join(cmd)}\n")
-                    f.flush()
-                    spec.proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
-                                                 stdin=subprocess.DEVNULL,
-                                                 start_new_session=True)
+                try:
+                    with open(logfile, "a") as f:
+                        f.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} "
+                                f"{shlex.join(cmd)}\n")
+                        f.flush()
+                        spec.proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
+                                                     stdin=subprocess.DEVNULL,
+                                                     start_new_session=True)
+                except OSError as exc:  # a full disk, a folder where the log goes: this run
+                    # fails, the others go on supervised (the error escaped the sweep, whose
+                    # running runs, in sessions of their own, went on as orphans)
+                    spec.result = f"failed: cannot start: {exc.strerror or exc}"
+                    log(f"[{total - len(queue)}/{total}] {spec.name}: {spec.result}")
+                    continue
                 spec.started = time.monotonic()
                 running.append(spec)
                 log(f"[{total - len(queue)}/{total}] {spec.name}: "
@@ -356,6 +365,11 @@ def run_sweep(strategies: Sequence[str] | str, seeds: int | Sequence[int], steps
             log(f"sweep: {signal.Signals(stop['signal']).name}: stopping {len(running)} "
                 "run(s) cleanly (SIGTERM); run the same command again to resume")
             _stop(running, stop_timeout_s, logs, log)
+    except BaseException:  # an error of the sweep's own: its runs are stopped, not orphaned
+        _stop(running, stop_timeout_s, logs, _tolerant(log))
+        with contextlib.suppress(OSError):
+            _write_manifest(logdir, names, seed_list, steps, config, overrides, runs)
+        raise
     finally:
         for sig, handler in handlers.items():
             signal.signal(sig, handler)

@@ -511,3 +511,48 @@ def test_a_run_json_with_wrong_values_stops_the_sweep_with_its_error(tmp_path, k
     (spec.path / "run.json").write_text(json.dumps({**info, key: value}))
     with pytest.raises(SweepError, match=re.escape(match)):
         run_state(spec, 1000, "test", {})
+
+
+def test_a_run_that_cannot_start_fails_alone_and_the_others_stay_supervised(tmp_path, fake):
+    """A log file that cannot be opened (a full disk; a folder in its place here) raised out
+    of run_sweep: a traceback, no sweep.json result, and the runs already started went on
+    unsupervised in their own sessions."""
+    launch, calls = fake
+    logdir = tmp_path / "s"
+    (logdir / "logs" / "cpa-seed0.log").mkdir(parents=True)
+    lines = []
+    rc = sweep.run_sweep("nr,cpa", 1, 1000, config="test", logdir=logdir, parallel=2,
+                         launch_cmd=launch, report=False, poll_s=0.05, log=lines.append)
+    assert rc == 1
+    assert any("cpa-seed0: failed: cannot start: Is a directory" in line for line in lines)
+    results = {r["name"]: r["result"] for r in json.loads((logdir / "sweep.json").read_text())
+               ["runs"]}
+    assert results == {"nr-seed0": "finished",
+                       "cpa-seed0": "failed: cannot start: Is a directory"}, results
+    assert [c["name"] for c in calls() if c["event"] == "end"] == ["nr-seed0"]
+
+
+def test_an_error_of_the_sweep_itself_stops_its_runs(tmp_path, fake, monkeypatch):
+    """Any error escaping the supervision loop stops the runs it started (own sessions, which
+    would outlive the sweep) and writes sweep.json before it propagates."""
+    launch, calls = fake
+    monkeypatch.setenv("FAKE_SLEEP", "60")
+    logdir = tmp_path / "s"
+    real = sweep.launch_command
+
+    def fail_on_the_second_run(spec, *args):
+        if spec.name == "fc-seed0":
+            deadline = time.monotonic() + 60  # the first run is up, its handler in place
+            while time.monotonic() < deadline and not any(
+                    c["event"] == "sleeping" for c in calls()):
+                time.sleep(0.1)
+            raise RuntimeError("sweep bug")
+        return real(spec, *args)
+
+    monkeypatch.setattr(sweep, "launch_command", fail_on_the_second_run)
+    with pytest.raises(RuntimeError, match="sweep bug"):
+        sweep.run_sweep("nr,fc", 1, 1000, config="test", logdir=logdir, parallel=2,
+                        launch_cmd=launch, report=False, poll_s=0.05, log=quiet,
+                        stop_timeout_s=30)
+    assert [c["name"] for c in calls() if c["event"] == "sigterm"] == ["nr-seed0"]
+    assert (logdir / "sweep.json").is_file()

@@ -95,8 +95,10 @@ def load_run(path: str | Path, steps: int | None = None) -> RunData:
     budget = int(info.get("steps") or 0)
     if budget > 0:
         steps = budget if steps is None else min(steps, budget)
-    train = runlog.filter_stats(runlog.read_stats(path / runlog.STATS), steps, mode="train")
-    evals = runlog.filter_stats(runlog.read_stats(path / runlog.EVAL_STATS), steps, mode=None)
+    train = runlog.filter_stats(runlog.read_stats(path / runlog.STATS, names), steps,
+                                mode="train")  # (an unknown task: named with file and line)
+    evals = runlog.filter_stats(runlog.read_stats(path / runlog.EVAL_STATS, names), steps,
+                                mode=None)
 
     def score(lines):
         return metrics.scores(runlog.summaries_from_stats(lines, names)) if lines else None

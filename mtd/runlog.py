@@ -195,13 +195,16 @@ def _cut_torn_tail(fd: int) -> None:
         os.ftruncate(fd, keep)
 
 
-def read_stats(path: str | os.PathLike) -> list[dict]:
+def read_stats(path: str | os.PathLike,
+               task_names: Sequence[str] | None = None) -> list[dict]:
     """The lines of a ``stats.jsonl`` / ``eval.jsonl`` file ([] when it does not exist).
 
     An unterminated last line (a writer killed mid-line) is ignored; a malformed complete line
-    raises :class:`RunDirError` naming the file and line number.
+    raises :class:`RunDirError` naming the file and line number, as does, with ``task_names``
+    (the run's), a line naming a task that is not one of them.
     """
     path = Path(path)
+    known = None if task_names is None else set(task_names)
     try:
         data = path.read_bytes()
     except FileNotFoundError:
@@ -219,10 +222,21 @@ def read_stats(path: str | os.PathLike) -> list[dict]:
         if not isinstance(obj, dict) or "length" not in obj:
             raise RunDirError(f"{path}:{number}: not an episode stats line")
         problem = _line_problem(obj)
+        if not problem and known is not None:
+            problem = _unknown_task(obj, known, task_names)
         if problem:
             raise RunDirError(f"{path}:{number}: {problem}")
         out.append(obj)
     return out
+
+
+def _unknown_task(line: Mapping[str, Any], known: set, task_names: Sequence[str]) -> str:
+    for key in ("completed", "assigned", "completed_while_assigned"):
+        for name in line.get(key, ()):
+            if name not in known:
+                return (f"stats line names task {name!r} in {key}, not one of the run's "
+                        f"{len(known)} tasks ({', '.join(list(task_names)[:3])}, ...)")
+    return ""
 
 
 def _line_problem(line: Mapping[str, Any]) -> str:
@@ -328,7 +342,7 @@ class EpisodeTracker:
         """A tracker holding the ``mode`` lines already in a stats file (none when it does not
         exist): a resumed run's curves go on from its stored episodes."""
         tracker = cls(task_names, window)
-        for line in filter_stats(read_stats(path), mode=mode):
+        for line in filter_stats(read_stats(path, task_names), mode=mode):
             tracker.add(line)
         return tracker
 
@@ -520,7 +534,7 @@ def write_summary(run_dir: str | os.PathLike, *, strategy: str, seed: int, confi
     if train_ratio_target is None:
         train_every = cfg.get("run", {}).get("train_every")
         train_ratio_target = 1.0 / train_every if train_every else None
-    train = filter_stats(read_stats(run_dir / STATS), steps, mode="train")
+    train = filter_stats(read_stats(run_dir / STATS, task_names), steps, mode="train")
     summary = {
         "format": FORMAT_VERSION, "strategy": str(strategy), "seed": int(seed), "config": cfg,
         "env_steps": int(env_steps), "updates": int(updates),
@@ -529,7 +543,7 @@ def write_summary(run_dir: str | os.PathLike, *, strategy: str, seed: int, confi
         "finished": bool(finished), "wall_time_s": float(wall_time_s),
         "task_names": task_names, "written": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-    evals = filter_stats(read_stats(run_dir / EVAL_STATS), steps, mode=None)
+    evals = filter_stats(read_stats(run_dir / EVAL_STATS, task_names), steps, mode=None)
     if evals:
         summary["eval"] = _score_block(evals, task_names)
     summary.update(extra)

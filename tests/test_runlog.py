@@ -470,3 +470,28 @@ def test_atomic_write_names_its_temp_file_for_the_stale_file_scan(tmp_path, monk
     assert tmp.parent == tmp_path and tmp.name.startswith(".latest.ckpt.")
     assert tmp.match(".*.tmp")  # what Learner.__init__'s cleanup globs
     assert not list(tmp_path.glob(".*.tmp"))  # and none left after a write
+
+
+def test_a_line_naming_an_unknown_task_is_named_by_file_and_line(tmp_path):
+    """It said 'stats line of episode 3' (counted after the mode and step filters, so not the
+    line) without the file, and a resumed run's tracker always said 'episode 1'."""
+    import json
+
+    from mtd import report
+
+    write_synthetic_run(tmp_path / "r", "cpa", 0, 5, eval_episodes=0)
+    path = tmp_path / "r" / runlog.STATS
+    lines = path.read_text().splitlines()
+    second = json.loads(lines[1])
+    second["mode"] = "eval"
+    lines[1] = json.dumps(second)
+    fourth = json.loads(lines[3])
+    fourth["completed"] = fourth.get("completed", []) + ["wake_upp"]
+    lines[3] = json.dumps(fourth)
+    path.write_text("\n".join(lines) + "\n")
+    want = f"{path}:4: stats line names task 'wake_upp' in completed, not one of the run's 22"
+    with pytest.raises(runlog.RunDirError, match=re.escape(want)):
+        report.load_run(tmp_path / "r")
+    with pytest.raises(runlog.RunDirError, match=re.escape(want)):
+        runlog.EpisodeTracker.from_file(path, "train", TASKS)
+    assert len(runlog.read_stats(path)) == 5  # without the run's names: no check

@@ -16,6 +16,7 @@ import pytest
     ("learner", ["--config", "test", "--compile-ab", "--set", "run.compile=true"],
      "--compile-ab compares against run.compile=true"),  # after minutes of checks, before
     ("learner", ["--config", "test", "--device", "tpu"], "--device 'tpu'"),
+    ("training", ["--config", "tiny", "--device", "tpu"], "--device 'tpu'"),
     ("training", ["--config", "tiny", "--strategy", "bogus"], "--strategy: unknown strategy"),
     ("training", ["--config", "tiny", "--strategy", " "], "--strategy: strategy ' ' is empty"),
     ("peer", ["--config", "test", "--repeats", "0"], "--repeats must be at least 1, got 0"),
@@ -56,6 +57,16 @@ def test_bad_numbers_are_usage_errors_before_any_work(capsys, module, argv, mess
     captured = capsys.readouterr()
     assert message in captured.err, captured.err
     assert "machine:" not in captured.out  # nothing was measured (each prints it first)
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(),
+                    reason="needs a machine without CUDA")
+@pytest.mark.parametrize("module,config", [("learner", "test"), ("training", "tiny")])
+def test_device_cuda_without_cuda_is_a_usage_error(capsys, module, config):
+    """It was a ValueError traceback (exit 1) after the bench's first lines."""
+    test_bad_numbers_are_usage_errors_before_any_work(
+        capsys, module, ["--config", config, "--device", "cuda"],
+        "--device 'cuda': device 'cuda' requested but CUDA is not available")
 
 
 @pytest.mark.parametrize("module", ["env", "replay", "learner", "system", "strategies",

@@ -38,7 +38,7 @@ import time
 
 import torch
 
-from mtd.bench.common import (check_minimums, config as bench_config, machine,
+from mtd.bench.common import (check_device, check_minimums, config as bench_config, machine,
                               parser as bench_parser)
 from mtd.config import apply_overrides
 from mtd.numba_target import FLAG
@@ -295,11 +295,9 @@ def main(argv: list[str] | None = None) -> int:
                    actions=1, rows=1, nudges=1)
     if args.threads:
         torch.set_num_threads(args.threads)
-    try:
-        on_cuda = (torch.device(args.device).type == "cuda" if args.device
-                   else torch.cuda.is_available())  # "cuda:0" too
-    except RuntimeError as exc:
-        p.error(f"--device {args.device!r}: {exc}")
+    check_device(p, args.device)
+    on_cuda = (torch.device(args.device).type == "cuda" if args.device
+               else torch.cuda.is_available())  # "cuda:0" too
     if on_cuda:
         # the float32 baseline in IEEE float32: cuDNN convolutions default to TF32, which
         # would make "fp32 eager" (and its nudged spread) partly 10-bit

@@ -28,8 +28,8 @@ import statistics
 import time
 from pathlib import Path
 
-from mtd.bench.common import (check_minimums, check_seed, config as bench_config, machine,
-                              parser as bench_parser)
+from mtd.bench.common import (check_device, check_minimums, check_seed, config as bench_config,
+                              machine, parser as bench_parser)
 
 
 def _timed(agent, times: list[float]):
@@ -89,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         training_strategy(args.strategy)
     except ValueError as exc:
         p.error(f"--strategy: {' '.join(str(exc).split())}")
+    check_device(p, args.device)
     overrides = list(args.set)
     if args.device:
         overrides.append(f"run.device={args.device}")

@@ -6,13 +6,13 @@ learned agent has to clear (design section 10).
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 
 import numpy as np
 
 from mtd import metrics
+from mtd.cli import OneLineParser
 from mtd.envs import MultiTaskCrafter
 from mtd.records import EpisodeBuilder
 from mtd.tasks import TASKS
@@ -51,7 +51,7 @@ def print_table(result: dict, names=TASKS, file=sys.stdout) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mtd.demo", description=__doc__)
+    parser = OneLineParser(prog="python -m mtd.demo", description=__doc__)
     parser.add_argument("--episodes", type=int, default=20,
                         help="random-policy episodes to play (default 20)")
     parser.add_argument("--seed", type=int, default=0,

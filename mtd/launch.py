@@ -26,6 +26,7 @@ import warnings
 from pathlib import Path
 
 from mtd import runlog
+from mtd.cli import OneLineParser
 from mtd.config import (ConfigError, apply_overrides, config_from_dict, load_config,
                         same_config, steps_problem)
 
@@ -39,16 +40,8 @@ class UsageError(Exception):
     """A bad argument: printed as one line, exit status 2."""
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):
-        """A malformed command line (unknown flag, ``--steps abc``): one line, exit 2, as
-        every other bad input (argparse would print its usage block first)."""
-        self.exit(EXIT_USAGE,
-                  f"error: {message} (python -m mtd.launch --help lists the arguments)\n")
-
-
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = _Parser(prog="python -m mtd.launch", description=__doc__,
+    p = OneLineParser(prog="python -m mtd.launch", description=__doc__,
                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--strategy", help="relabel strategy: nr, fc, cpa, aa, ac, all, or a custom "
                    "'+'-joined set of NaNc FaNc NaFc FaFc PaNc PaFc (required unless --resume)")

@@ -28,6 +28,7 @@ import numpy as np
 
 from mtd import metrics, runlog
 from mtd.atomic import atomic_write_bytes
+from mtd.cli import OneLineParser
 
 __all__ = ["PAPER_ORDER", "PAPER_NAMES", "RunData", "canonical_strategy", "load_run", "expand_paths", "aggregate",
            "build_report", "write_report", "main"]
@@ -595,7 +596,7 @@ def _plots_written(out: Path) -> set[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mtd.report", description=__doc__,
+    parser = OneLineParser(prog="python -m mtd.report", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", metavar="RUN_DIR",
                         help="run directories, or folders whose subfolders are run directories")

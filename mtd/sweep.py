@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
 from mtd import runlog
+from mtd.cli import OneLineParser
 from mtd.config import (ConfigError, config_to_dict, load_config, same_config,
                         steps_problem)
 
@@ -477,7 +478,7 @@ def _default_logdir() -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mtd.sweep", description=__doc__,
+    parser = OneLineParser(prog="python -m mtd.sweep", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--strategies", default=PAPER_STRATEGIES,
                         help=f"comma-separated names or custom '+' specs (default "

@@ -547,3 +547,24 @@ def test_a_resume_names_run_json_for_its_stored_config_and_budget(clean_env, cap
     err = capsys.readouterr().err.strip()
     assert "the resumed run's budget (run.json's steps) 3000 must be at least 5010" in err, err
     assert "--steps" not in err
+
+
+@pytest.mark.parametrize("module,argv,message", [
+    ("mtd.launch", ["--bogus"], "unrecognized arguments: --bogus"),
+    ("mtd.sweep", ["--seeds", "x"], "argument --seeds: invalid int value: 'x'"),
+    ("mtd.report", ["run", "--curves", "bad"], "argument --curves: invalid choice: 'bad'"),
+    ("mtd.demo", ["--episodes", "0"], "--episodes must be at least 1, got 0"),
+    ("mtd.bench.env", ["--bogus"], "unrecognized arguments: --bogus"),
+    ("mtd.bench.learner", ["--repeats", "x"], "argument --repeats: invalid int value: 'x'"),
+])
+def test_every_command_refuses_a_malformed_command_line_in_one_line(capsys, module, argv,
+                                                                     message):
+    """Only mtd.launch did: the others printed argparse's usage block first."""
+    import importlib
+
+    with pytest.raises(SystemExit) as exit_info:
+        importlib.import_module(module).main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"error: {message}"), err
+    assert "--help lists the arguments" in err and "usage:" not in err

@@ -9,6 +9,8 @@ import statistics
 import time
 from typing import Callable
 
+from mtd.cli import OneLineParser
+
 
 def machine() -> str:
     """One line naming the CPU, core count and relevant ISA flags (and the GPU if any)."""
@@ -52,7 +54,7 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
 def argparser(name: str, doc: str | None) -> argparse.ArgumentParser:
     """The argument parser of ``python -m mtd.bench NAME``."""
-    return argparse.ArgumentParser(prog=f"python -m mtd.bench {name}", description=doc,
+    return OneLineParser(prog=f"python -m mtd.bench {name}", description=doc,
                                    formatter_class=HelpFormatter)
 
 

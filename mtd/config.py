@@ -165,9 +165,12 @@ def _all_keys() -> list[str]:
 
 def _unknown(key: str) -> ConfigError:
     sections = list(_fields(Config))
+    if key in sections:  # '--set run=3': a section where a key goes
+        return ConfigError(f"config section {key!r} needs a key: give {key}.NAME=VALUE (e.g. "
+                           f"{next(k for k in _all_keys() if k.startswith(key + '.'))})")
     bare = "." not in key and [k for k in _all_keys() if k.split(".", 1)[1] == key]
     if "." not in key and not bare:  # a top-level name: a section, misspelt ('modle', 'rn')
-        close = difflib.get_close_matches(key, sections, n=2, cutoff=0.4)
+        close = difflib.get_close_matches(key, sections, n=2, cutoff=0.6)
         hint = f"; did you mean section {' or '.join(map(repr, close))}?" if close else ""
         return ConfigError(f"unknown config section {key!r}{hint} (sections: "
                            f"{', '.join(sections)}; keys are section.name)")

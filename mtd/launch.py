@@ -144,7 +144,7 @@ def prepare(args: argparse.Namespace) -> dict:
             raise UsageError(f"--resume {str(run_dir)!r} is not a run directory (it has no "
                              f"{runlog.RUN_INFO}); give a directory that mtd.launch created")
         try:
-            info = runlog.read_run_info(run_dir)
+            info = runlog.read_run_info(run_dir, strategy=True)
             state = runlog._read_json(run_dir / "state.json")  # the driver reads them once
             learner = runlog._read_json(run_dir / runlog.CHECKPOINT_DIR / "learner.json")
         except runlog.RunDirError as exc:  # run.json's values too (runlog.read_run_info)

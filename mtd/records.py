@@ -125,18 +125,19 @@ class EpisodeBuilder:
         rows = self._rows
         k = self._k
         task = np.asarray(obs["task"])
-        hot = np.flatnonzero(task)
-        if task.shape != (k,) or hot.size != 1 or task[hot[0]] != 1:
+        j = int(task.argmax()) if task.size else 0
+        if task.shape != (k,) or k == 0 or task[j] != 1 or np.count_nonzero(task) != 1:
             # argmax made an all-zero or multi-hot task a silent task 0 (or the first hot one)
             raise RecordError(f"obs['task'] must be a one-hot vector of the episode's K={k} "
-                              f"tasks, got shape {task.shape} with {hot.size} nonzero entries")
+                              f"tasks, got shape {task.shape} with {np.count_nonzero(task)} "
+                              "nonzero entries")
         for name, value in (("task_rewards", reward), ("task_completed", completed)):
             if np.shape(value) != (k,):  # else finish() failed, naming no field, on the whole
                 raise RecordError(f"info[{name!r}] must have shape ({k},), one entry per task, "
                                   f"got {np.shape(value)}")
         rows["image"].append(obs["image"])
         rows["action"].append(action)
-        rows["assigned"].append(int(hot[0]))
+        rows["assigned"].append(j)
         rows["task_reward"].append(reward)
         rows["task_completed"].append(completed)
         rows["is_first"].append(first)
@@ -144,13 +145,13 @@ class EpisodeBuilder:
         rows["is_terminal"].append(terminal)
 
 
-def validate(record: Mapping[str, Any], num_actions: int | None = None) -> int:
+def validate(record: Mapping[str, Any]) -> int:
     """Checks a record against design section 4 and returns K, its number of tasks.
 
     Raises :class:`RecordError` naming the first offending field: a missing or unknown key, a
     wrong dtype or shape, a task completed twice, a non-finite reward, ``assigned`` out of
-    ``[0, K)``, a negative ``action`` (or one of ``num_actions`` or more, when given),
-    inconsistent ``is_first`` / ``is_last`` flags, or a reset entry (index 0) with an action, a
+    ``[0, K)``, a negative ``action`` (a :class:`~mtd.replay.ReplayShard` made with
+    ``num_actions`` also refuses those beyond it), inconsistent ``is_first`` / ``is_last`` flags, or a reset entry (index 0) with an action, a
     reward or a completion.
     """
     if not isinstance(record, Mapping):
@@ -213,12 +214,10 @@ def validate(record: Mapping[str, Any], num_actions: int | None = None) -> int:
         bad = int(assigned[(assigned < 0) | (assigned >= k)][0])
         raise RecordError(f"field 'assigned' has task {bad} out of range [0, {k})")
     actions = record["action"]
-    bad = (actions < 0) if num_actions is None else (actions < 0) | (actions >= num_actions)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        valid = "0 or more" if num_actions is None else f"[0, {num_actions})"
-        raise RecordError(f"field 'action' has action {int(actions[i])} at index {i}; valid "
-                          f"actions: {valid}")
+    if actions.min() < 0:
+        i = int(np.argmax(actions < 0))
+        raise RecordError(f"field 'action' has action {int(actions[i])} at index {i}; actions "
+                          "are 0 or more")
     first = np.zeros(n, bool)
     first[0] = True
     if not np.array_equal(record["is_first"], first):

@@ -87,9 +87,10 @@ class RunData:
 
 def load_run(path: str | Path, steps: int | None = None) -> RunData:
     """A run scored over its episodes that ended by env step ``steps`` and by its own budget
-    (``run.json``'s ``steps``), as its ``summary.json`` is: env actors are granted steps in
-    units of their env count, so a budget that is not a multiple of it is passed by a few
-    steps, and episodes ending there do not count."""
+    (``run.json``'s ``steps``), as its ``summary.json`` is. The runtime stamps no line past
+    the budget (its last grant may pass it by fewer steps than an actor's env count: episodes
+    ending in those steps are stamped with the budget and count); lines past it, from runs of
+    before the twenty-second session or other tools, do not count."""
     path = Path(path)
     info = runlog.read_run_info(path)
     names = list(info["task_names"])
@@ -292,9 +293,16 @@ def _flat_config(config) -> dict:
             if isinstance(keys, dict) for key, value in keys.items()}
 
 
+# keys that change how a run executes, not what it learns: a resume with --set run.device=cpu
+# or other learner threads writes them into run.json, and that is no unlike run
+EXECUTION_KEYS = frozenset({"run.device", "run.learner_threads", "run.learner_cpus",
+                            "run.log_every", "run.checkpoint_every", "run.compile"})
+
+
 def _differing_keys(configs: Sequence[dict]) -> list[str]:
-    """The keys whose values are not the same in all of ``configs``, sorted."""
-    keys = set().union(*configs) if configs else set()
+    """The keys whose values are not the same in all of ``configs``, sorted (leaving out
+    :data:`EXECUTION_KEYS`)."""
+    keys = (set().union(*configs) if configs else set()) - EXECUTION_KEYS
     return sorted(k for k in keys if len({json.dumps(c.get(k), sort_keys=True)
                                           for c in configs}) > 1)
 

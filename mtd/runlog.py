@@ -447,15 +447,18 @@ def write_run_info(run_dir: str | os.PathLike, info: Mapping[str, Any]) -> None:
     atomic_write_json(Path(run_dir) / RUN_INFO, info)
 
 
-def read_run_info(run_dir: str | os.PathLike) -> dict:
-    """``run.json`` of a run directory; :class:`RunDirError` when there is none."""
+def read_run_info(run_dir: str | os.PathLike, strategy: bool = False) -> dict:
+    """``run.json`` of a run directory; :class:`RunDirError` when there is none or its values
+    are of the wrong kinds or out of range, and with ``strategy`` (a resume, a sweep: they
+    train with it) when its strategy does not parse. A report reads runs whose strategies an
+    older version accepted (' ' until the twenty-first session) without the last check."""
     info = _read_json(Path(run_dir) / RUN_INFO)
     if info is None:
         raise RunDirError(f"{run_dir} is not a run directory (no {RUN_INFO})")
     missing = [key for key in RUN_INFO_KEYS if key not in info]
     if missing:
         raise RunDirError(f"{Path(run_dir) / RUN_INFO} lacks key(s) {missing}")
-    problem = _run_info_problem(info)
+    problem = _run_info_problem(info, strategy)
     if problem:  # a string seed, a list config: they raised deep in a resume, sweep or report
         raise RunDirError(f"{Path(run_dir) / RUN_INFO}'s {problem}")
     return info
@@ -466,9 +469,11 @@ _RUN_INFO_TYPES = {"strategy": str, "config_name": str, "seed": int, "steps": in
 _KIND_NAMES = {str: "a string", int: "an integer", dict: "a mapping", list: "a list"}
 
 
-def _run_info_problem(info: Mapping) -> str | None:
+def _run_info_problem(info: Mapping, strategy: bool) -> str | None:
     """What is wrong with a parsed run.json's values (None when nothing): the kinds of its
-    keys, the seed's and budget's ranges, a strategy that does not parse."""
+    keys, the seed's and budget's ranges, and with ``strategy`` one that does not parse."""
+    import warnings
+
     from mtd.replay import training_strategy
 
     for key, kind in _RUN_INFO_TYPES.items():
@@ -479,8 +484,12 @@ def _run_info_problem(info: Mapping) -> str | None:
         return f"task_names is {info['task_names']!r}, not a list of task names"
     if not 0 <= info["seed"] < 2**32 or info["steps"] <= 0:
         return f"seed {info['seed']} or steps {info['steps']} is out of range"
+    if not strategy:
+        return None
     try:
-        training_strategy(info["strategy"])
+        with warnings.catch_warnings():  # a set without PaFc: warned when it was launched
+            warnings.simplefilter("ignore")
+            training_strategy(info["strategy"])
     except ValueError as exc:
         return f"strategy {info['strategy']!r} is not one: {' '.join(str(exc).split())}"
     return None

@@ -163,7 +163,7 @@ def run_state(spec: RunSpec, steps: int, config_name: str, config: Mapping) -> s
         raise SweepError(f"{path} exists but is not a run directory (no {runlog.RUN_INFO}); "
                          "move it away or use another --logdir")
     try:
-        info = runlog.read_run_info(path)
+        info = runlog.read_run_info(path, strategy=True)
         summary = runlog.read_summary(path)
     except runlog.RunDirError as exc:
         raise SweepError(f"{exc}; move the run away or use another --logdir") from None

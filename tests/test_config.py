@@ -82,6 +82,7 @@ def test_round_trip_dict():
 @pytest.mark.parametrize("override,match", [
     ("model.dter=3", r"unknown config key 'model.dter'; did you mean model.deter"),
     ("deter=3", r"unknown config key 'deter'; did you mean model.deter"),
+    ("run=3", r"config section 'run' needs a key: give run.NAME=VALUE \(e.g. run\."),
     ("modle.deter=3", r"unknown config key 'modle.deter'.*model.deter"),
     ("model.deter=abc", r"config key 'model.deter' expects int, got 'abc'"),
     ("model.deter=1.5", r"'model.deter' expects int"),
@@ -135,6 +136,7 @@ def test_file_errors(tmp_path):
     ("run:\n  train_every: 2\n  train_every: 3\n", "key 'train_every' appears twice"),
     ("modle: {}\n", "unknown config section 'modle'; did you mean section 'model'"),  # passed
     ("rn: {}\n", "unknown config section 'rn'; did you mean section 'run'"),  # named no match
+    ("bogus: {}\n", r"unknown config section 'bogus' \(sections: env"),  # no far-off guess
     ("[]\n", "must hold a mapping of sections, got \\[\\]"),  # these three read as {}
     ("false\n", "must hold a mapping of sections, got False"),
     ("0\n", "must hold a mapping of sections, got 0"),

@@ -201,18 +201,14 @@ def test_validate_names_the_field(changes, field):
         validate(_broken(**changes))
 
 
-def test_validate_refuses_actions_out_of_range_naming_index_and_range():
+def test_validate_refuses_negative_actions_naming_the_index():
     rec = random_record()
     rec["action"][7] = -3
-    with pytest.raises(RecordError, match=r"'action' has action -3 at index 7; valid actions: "
-                                          r"0 or more"):
+    with pytest.raises(RecordError, match=r"'action' has action -3 at index 7; actions are 0 "
+                                          r"or more"):
         validate(rec)
     rec["action"][7] = 17
-    assert validate(rec) == 5  # no upper bound unless given
-    with pytest.raises(RecordError, match=r"'action' has action 17 at index 7; valid actions: "
-                                          r"\[0, 17\)"):
-        validate(rec, num_actions=17)
-    assert validate(rec, num_actions=18) == 5
+    assert validate(rec) == 5  # the upper bound is the shard's (ReplayShard(num_actions=))
 
 
 def test_validate_refuses_non_string_field_names():

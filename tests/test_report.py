@@ -154,9 +154,9 @@ def test_steps_cut_is_respected(sweep, tmp_path):
 
 
 def test_episodes_past_a_runs_budget_are_not_counted(tmp_path):
-    """As in summary.json: env actors are granted steps in units of their env count, so a
-    run may pass its budget by a few steps; episodes ending there are not scored, with or
-    without --steps (a larger --steps does not lift the run's own budget)."""
+    """As in summary.json: lines stamped past a run's budget (the runtime's last grant passed
+    it until the twenty-second session; other tools) are not scored, with or without --steps
+    (a larger --steps does not lift the run's own budget)."""
     write_synthetic_run(tmp_path / "r", "nr", 0, 10, steps=1, finished=None)
     lines = runlog.read_stats(tmp_path / "r" / runlog.STATS)
     budget = lines[6]["env_step"] + 1  # 7 episodes end by the budget, 3 past it
@@ -377,12 +377,34 @@ def test_the_mixed_config_warning_compares_configs_not_their_names(tmp_path):
                         config={"run": {"train_every": 5}, "replay": {"batch": 16}})
     write_synthetic_run(tmp_path / "b", "cpa", 1, 5, config_name="paper",
                         config={"run": {"train_every": 10}, "replay": {"batch": 16}})
-    write_synthetic_run(tmp_path / "c", "nr", 0, 5, config_name="paper")
-    write_synthetic_run(tmp_path / "d", "nr", 1, 5, config_name="configs/paper.yaml")
+    write_synthetic_run(tmp_path / "c", "nr", 0, 5, config_name="paper",
+                        config={"run": {"train_every": 5, "device": "cuda"}})
+    write_synthetic_run(tmp_path / "d", "nr", 1, 5, config_name="configs/paper.yaml",
+                        config={"run": {"train_every": 5, "device": "cpu",
+                                        "learner_threads": 2}})  # where, not what: alike
     report.write_report([tmp_path / n for n in "abcd"], tmp_path / "out", curves="none")
     md = (tmp_path / "out" / "report.md").read_text()
     assert "strategies cpa (run.train_every) mix runs of different configs" in md, md
     assert "nr (" not in md
+
+
+def test_a_run_of_a_strategy_launches_now_refuse_is_still_reported(tmp_path, capsys):
+    """read_run_info's strategy check is the launch's and the sweep's: a report of a folder
+    holding one run of strategy ' ' (accepted until the twenty-first session) refused the
+    whole folder, and custom sets without PaFc printed Python's UserWarning."""
+    import warnings
+
+    write_synthetic_run(tmp_path / "a", "cpa", 0, 5)
+    write_synthetic_run(tmp_path / "b", "NaFc", 0, 5)
+    info = json.loads((tmp_path / "a" / "run.json").read_text())
+    (tmp_path / "a" / "run.json").write_text(json.dumps({**info, "strategy": " "}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # any warning fails the test
+        data = report.write_report([tmp_path / "a", tmp_path / "b"], tmp_path / "out",
+                                   curves="none")
+    assert len(data["runs"]) == 2
+    with pytest.raises(runlog.RunDirError, match="strategy ' ' is not one"):
+        runlog.read_run_info(tmp_path / "a", strategy=True)
 
 
 def test_runs_of_other_budgets_cut_at_one_steps_get_no_budget_warning(tmp_path):

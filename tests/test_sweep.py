@@ -555,4 +555,6 @@ def test_an_error_of_the_sweep_itself_stops_its_runs(tmp_path, fake, monkeypatch
                         launch_cmd=launch, report=False, poll_s=0.05, log=quiet,
                         stop_timeout_s=30)
     assert [c["name"] for c in calls() if c["event"] == "sigterm"] == ["nr-seed0"]
-    assert (logdir / "sweep.json").is_file()
+    results = {r["name"]: r["result"] for r in json.loads((logdir / "sweep.json").read_text())
+               ["runs"]}
+    assert results["nr-seed0"] == "stopped", results  # rewritten after the stop

@@ -214,7 +214,19 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
 
     ``checkpoint_updates``: a resume's update count as its checkpoint holds it (what
     mtd.launch's check read; None: ``checkpoints/learner.json``'s, which is written after the
-    checkpoint and so can lag it by one checkpoint after a kill between the two)."""
+    checkpoint and so can lag it by one checkpoint after a kill between the two).
+
+    Ctrl-C and SIGTERM are taken from the first step to the written summary: one that came
+    while the actors started (a resume had already removed its old summary.json) or while
+    the run wound down (a supervisor's repeated SIGTERM) ended the process with nothing
+    written until the twenty-second session; now it stops the run as one in its loop does."""
+    with _StopFlag() as flag:
+        return _run_training(cfg, config_name, strategy, steps, seed, run_dir, spec, resume,
+                             progress, poll_s, log, checkpoint_updates, flag)
+
+
+def _run_training(cfg, config_name, strategy, steps, seed, run_dir, spec, resume, progress,
+                  poll_s, log, checkpoint_updates, flag) -> dict:
     from torch.utils.tensorboard import SummaryWriter
 
     run_dir = Path(run_dir)
@@ -247,9 +259,10 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
     env_refs = [a.run.remote() for a in run.env_actors]
     env_of = {ref: i for i, ref in enumerate(env_refs)}
     watching = list(env_refs)  # env actors' tasks not yet finished
-    failure, learner_failed = None, False
-    if run.evaluator is not None:
-        run.evaluator.run.remote()
+    failure, learner_failed, eval_error = None, False, None
+    # the evaluator's task, watched: an error in it (or in its constructor on a restart) ended
+    # greedy evaluation while summary.json said finished with no word of it
+    eval_ref = run.evaluator.run.remote() if run.evaluator is not None else None
     # resumed runs keep their history, training and greedy evaluation alike (TensorBoard's
     # cumulative and rolling curves go on from the stored episodes instead of from zero)
     tracker = runlog.EpisodeTracker.from_file(run_dir / runlog.STATS, "train", spec["task_names"])
@@ -266,8 +279,7 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
     try:
         eval_file = (runlog.StatsWriter(run_dir / runlog.EVAL_STATS) if cfg.run.eval_every > 0
                      else contextlib.nullcontext())  # no eval.jsonl without greedy evaluation
-        with runlog.StatsWriter(run_dir / runlog.STATS) as stats, eval_file as evals, \
-                _StopFlag() as flag:
+        with runlog.StatsWriter(run_dir / runlog.STATS) as stats, eval_file as evals:
 
             def record(lines: list[dict]) -> list[dict]:
                 train = []
@@ -281,64 +293,81 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
                         train.append(line)
                 return train
 
-            while True:
-                done, _ = ray.wait([learner_ref], timeout=poll_s)
-                # An env actor's task that ends with an error (a shard refusing its episodes:
-                # a full disk, an unwritable directory) is not retried by Ray, which restarts
-                # dead actors only: stop the run and say why, rather than wait for steps that
-                # no actor takes.
-                ended, watching = (ray.wait(watching, num_returns=len(watching), timeout=0)
-                                   if watching else ([], []))
-                for ref in ended:
-                    try:
-                        ray.get(ref)
-                    except Exception as exc:
-                        if failure is None:
-                            failure = f"env actor {env_of[ref]} failed: {_first_line(exc)}"
-                            log(f"\nstopping: {failure}")
-                            ray.get(run.coordinator.stop.remote())
-                if (ended and not watching and failure is None
-                        and not ray.get(run.coordinator.status.remote())["stopped"]
-                        and _no_episode(run)):  # (a stop, e.g. Ctrl-C, also ends the actors)
-                    # every env actor spent its share of the budget and returned, and no
-                    # episode finished (their sends are done by then): the learner would wait
-                    # for replay data forever, and the run with it
-                    failure = ("no episode finished within the budget: every env actor took "
-                               "its steps first; raise --steps above env.length times the "
-                               "envs (run.num_env_actors x run.envs_per_actor), or lower "
-                               "env.length")
-                    log(f"\nstopping: {failure}")
-                    ray.get(run.coordinator.stop.remote())
-                status = ray.get(run.coordinator.status.remote())
-                lines = record(ray.get(run.coordinator.drain_episodes.remote()))
-                # against the learner's update count, as design section 8 defines the lag and
-                # the learner's own lag of replayed rows does (until the twentieth session the
-                # last published weights' version: up to run.broadcast_every - 1 too low)
-                lags = policy_lags([line.get("policy_version", 0) for line in lines],
-                                   status["updates"])
-                lag[0] += float(lags.sum())
-                lag[1] += len(lags)
-                now = time.perf_counter()
-                if now - last[0] >= 1.0:
-                    fps = (status["env_steps"] - last[1]) / (now - last[0])
-                    last = (now, status["env_steps"])
-                scalars = tracker.scalars()
-                if lines:
-                    _write_scalars(writer, run, status, scalars, fps, lags)
-                if len(eval_tracker) > eval_seen:
-                    eval_seen = len(eval_tracker)
-                    for key, value in eval_tracker.scalars().items():
-                        writer.add_scalar(f"eval_greedy/{key}", value, status["env_steps"])
-                runlog.atomic_write_json(run_dir / STATE, {
-                    "env_steps": status["env_steps"], "updates": status["updates"],
-                    "episodes": len(tracker), "time": time.time()})
-                bar.update(status, fps, scalars)
-                if flag.event.is_set() and not status["stopped"]:
-                    stopped_by_signal = True
-                    log("\nstopping: waiting for the learner's final checkpoint ...")
-                    ray.get(run.coordinator.stop.remote())
-                if done:
-                    break
+            try:
+                while True:
+                    done, _ = ray.wait([learner_ref], timeout=poll_s)
+                    # An env actor's task that ends with an error (a shard refusing its episodes:
+                    # a full disk, an unwritable directory) is not retried by Ray, which restarts
+                    # dead actors only: stop the run and say why, rather than wait for steps that
+                    # no actor takes.
+                    ended, watching = (ray.wait(watching, num_returns=len(watching), timeout=0)
+                                       if watching else ([], []))
+                    for ref in ended:
+                        try:
+                            ray.get(ref)
+                        except Exception as exc:
+                            if failure is None:
+                                failure = f"env actor {env_of[ref]} failed: {_first_line(exc)}"
+                                log(f"\nstopping: {failure}")
+                                ray.get(run.coordinator.stop.remote())
+                    if (ended and not watching and failure is None
+                            and not ray.get(run.coordinator.status.remote())["stopped"]
+                            and _no_episode(run)):  # (a stop, e.g. Ctrl-C, also ends the actors)
+                        # every env actor spent its share of the budget and returned, and no
+                        # episode finished (their sends are done by then): the learner would wait
+                        # for replay data forever, and the run with it
+                        failure = ("no episode finished within the budget: every env actor took "
+                                   "its steps first; raise --steps above env.length times the "
+                                   "envs (run.num_env_actors x run.envs_per_actor), or lower "
+                                   "env.length")
+                        log(f"\nstopping: {failure}")
+                        ray.get(run.coordinator.stop.remote())
+                    if eval_ref is not None and ray.wait([eval_ref], timeout=0)[0]:
+                        try:
+                            ray.get(eval_ref)  # (it returns when the run stops or is done)
+                        except Exception as exc:
+                            eval_error = _first_line(exc)
+                            log(f"\ngreedy evaluation failed: {eval_error}; training goes on, "
+                                "summary.json names it (eval_error)")
+                        eval_ref = None
+                    status = ray.get(run.coordinator.status.remote())
+                    lines = record(ray.get(run.coordinator.drain_episodes.remote()))
+                    # against the learner's update count, as design section 8 defines the lag and
+                    # the learner's own lag of replayed rows does (until the twentieth session the
+                    # last published weights' version: up to run.broadcast_every - 1 too low)
+                    lags = policy_lags([line.get("policy_version", 0) for line in lines],
+                                       status["updates"])
+                    lag[0] += float(lags.sum())
+                    lag[1] += len(lags)
+                    now = time.perf_counter()
+                    if now - last[0] >= 1.0:
+                        fps = (status["env_steps"] - last[1]) / (now - last[0])
+                        last = (now, status["env_steps"])
+                    scalars = tracker.scalars()
+                    if lines:
+                        _write_scalars(writer, run, status, scalars, fps, lags)
+                    if len(eval_tracker) > eval_seen:
+                        eval_seen = len(eval_tracker)
+                        for key, value in eval_tracker.scalars().items():
+                            writer.add_scalar(f"eval_greedy/{key}", value, status["env_steps"])
+                    runlog.atomic_write_json(run_dir / STATE, {
+                        "env_steps": status["env_steps"], "updates": status["updates"],
+                        "episodes": len(tracker), "time": time.time()})
+                    bar.update(status, fps, scalars)
+                    if flag.event.is_set() and not status["stopped"]:
+                        stopped_by_signal = True
+                        log("\nstopping: waiting for the learner's final checkpoint ...")
+                        ray.get(run.coordinator.stop.remote())
+                    if done:
+                        break
+            except Exception as exc:  # the driver's own error: a full disk under stats.jsonl or
+                # state.json, a dead coordinator. The run stops as for an actor's error (the
+                # learner writes its final checkpoint, summary.json names the error) where the
+                # exception used to kill every actor with nothing written
+                failure = failure or f"the driver failed: {_first_line(exc)}"
+                log(f"\nstopping: {failure}")
+                with contextlib.suppress(Exception):
+                    ray.get(run.coordinator.stop.remote(), timeout=60)
             try:
                 learner_info = ray.get(learner_ref)
             except Exception as exc:  # an error in its run(), not a death (Ray restarts those)
@@ -352,8 +381,11 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
                     actor_infos.append(ray.get(ref))
                 except Exception as exc:
                     failure = failure or f"env actor {env_of[ref]} failed: {_first_line(exc)}"
-            record(ray.get(run.coordinator.drain_episodes.remote()))
-            status = ray.get(run.coordinator.status.remote())
+            try:  # the last lines and counts (after a driver error, the same may fail again)
+                record(ray.get(run.coordinator.drain_episodes.remote()))
+                status = ray.get(run.coordinator.status.remote())
+            except Exception as exc:
+                failure = failure or f"the driver failed: {_first_line(exc)}"
             shard_stats, shard_failed = [], False
             for i, shard in enumerate(run.shards):
                 # a shard whose restart failed in its constructor (a file where its directory
@@ -393,7 +425,7 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
                                                                   for s in shard_stats),
         policy_lag_mean=lag[0] / lag[1] if lag[1] else None,
         weights_long_polls=status["weights_long_polls"],
-        stopped_by_signal=stopped_by_signal, error=failure)
+        stopped_by_signal=stopped_by_signal, error=failure, eval_error=eval_error)
     if failure is not None:
         saved = ("its last periodic checkpoint (run.checkpoint_every) and summary.json were "
                  "kept" if learner_failed else "the learner's checkpoint and summary.json were "

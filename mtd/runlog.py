@@ -561,5 +561,20 @@ def write_summary(run_dir: str | os.PathLike, *, strategy: str, seed: int, confi
 
 
 def read_summary(run_dir: str | os.PathLike) -> dict | None:
-    """``summary.json`` of a run directory, or None while the run has not written one."""
-    return _read_json(Path(run_dir) / SUMMARY)
+    """``summary.json`` of a run directory, or None while the run has not written one;
+    :class:`RunDirError` when a value the report and the sweep read is of the wrong kind (a
+    hand-edited ``env_steps: "12"`` was a format error deep in the report)."""
+    path = Path(run_dir) / SUMMARY
+    summary = _read_json(path)
+    for key, kinds, what in (("env_steps", (int,), "an integer"),
+                             ("finished", (bool,), "true or false"),
+                             ("stopped_by_signal", (bool,), "true or false"),
+                             ("overall_score", (int, float, type(None)), "a number or null"),
+                             ("assigned_score", (int, float, type(None)), "a number or null"),
+                             ("error", (str, type(None)), "a string or null")):
+        if summary is None or key not in summary:
+            continue
+        value = summary[key]
+        if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
+            raise RunDirError(f"{path}'s {key} is {value!r}, not {what}")
+    return summary

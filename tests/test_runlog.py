@@ -495,3 +495,20 @@ def test_a_line_naming_an_unknown_task_is_named_by_file_and_line(tmp_path):
     with pytest.raises(runlog.RunDirError, match=re.escape(want)):
         runlog.EpisodeTracker.from_file(path, "train", TASKS)
     assert len(runlog.read_stats(path)) == 5  # without the run's names: no check
+
+
+@pytest.mark.parametrize("key,value", [("env_steps", "12"), ("finished", "yes"),
+                                       ("overall_score", "high"), ("error", 3),
+                                       ("env_steps", True)])
+def test_a_summary_value_of_the_wrong_kind_is_named(tmp_path, key, value):
+    """A hand-edited summary.json gave a format error or a TypeError deep in the report."""
+    import json
+
+    write_synthetic_run(tmp_path / "r", "cpa", 0, 3)
+    path = tmp_path / "r" / runlog.SUMMARY
+    summary = json.loads(path.read_text())
+    path.write_text(json.dumps({**summary, key: value}))
+    with pytest.raises(runlog.RunDirError, match=re.escape(f"summary.json's {key} is {value!r}")):
+        runlog.read_summary(tmp_path / "r")
+    path.write_text(json.dumps(summary))
+    assert runlog.read_summary(tmp_path / "r")["strategy"] == "cpa"

@@ -231,6 +231,17 @@ def _run_training(cfg, config_name, strategy, steps, seed, run_dir, spec, resume
 
     run_dir = Path(run_dir)
     t_start = time.time()
+    # resumed runs keep their history, training and greedy evaluation alike (TensorBoard's
+    # cumulative and rolling curves go on from the stored episodes instead of from zero);
+    # read before anything is written or started, so that an unreadable line stops nothing
+    try:
+        tracker = runlog.EpisodeTracker.from_file(run_dir / runlog.STATS, "train",
+                                                  spec["task_names"])
+        eval_tracker = runlog.EpisodeTracker.from_file(run_dir / runlog.EVAL_STATS, "eval",
+                                                       spec["task_names"])
+    except runlog.RunDirError as exc:
+        raise RunError(f"cannot continue the run: {exc}") from None
+    eval_seen = len(eval_tracker)
     if resume:
         state = read_state(run_dir)
         updates = (_learner_updates(run_dir) if checkpoint_updates is None
@@ -255,28 +266,23 @@ def _run_training(cfg, config_name, strategy, steps, seed, run_dir, spec, resume
         state, updates, segment = {"env_steps": 0}, 0, 0
     run = start_actors(cfg, spec, strategy, run_dir, seed, steps, state["env_steps"], updates,
                        segment)
-    learner_ref = run.learner.run.remote()
-    env_refs = [a.run.remote() for a in run.env_actors]
-    env_of = {ref: i for i, ref in enumerate(env_refs)}
-    watching = list(env_refs)  # env actors' tasks not yet finished
-    failure, learner_failed, eval_error = None, False, None
-    # the evaluator's task, watched: an error in it (or in its constructor on a restart) ended
-    # greedy evaluation while summary.json said finished with no word of it
-    eval_ref = run.evaluator.run.remote() if run.evaluator is not None else None
-    # resumed runs keep their history, training and greedy evaluation alike (TensorBoard's
-    # cumulative and rolling curves go on from the stored episodes instead of from zero)
-    tracker = runlog.EpisodeTracker.from_file(run_dir / runlog.STATS, "train", spec["task_names"])
-    eval_tracker = runlog.EpisodeTracker.from_file(run_dir / runlog.EVAL_STATS, "eval",
-                                                   spec["task_names"])
-    eval_seen = len(eval_tracker)
-    lag = [0.0, 0]  # sum, count
-    writer = SummaryWriter(str(run_dir / runlog.TB_DIR))
-    bar = _Progress(steps, state["env_steps"], progress)
-    stopped_by_signal = False
-    status = ray.get(run.coordinator.status.remote())
-    last = (time.perf_counter(), status["env_steps"])
-    fps = 0.0
+    writer = bar = None  # (made in the try: a failure there still kills the actors)
     try:
+        learner_ref = run.learner.run.remote()
+        env_refs = [a.run.remote() for a in run.env_actors]
+        env_of = {ref: i for i, ref in enumerate(env_refs)}
+        watching = list(env_refs)  # env actors' tasks not yet finished
+        failure, learner_failed, eval_error = None, False, None
+        # the evaluator's task, watched: an error in it (or in its constructor on a restart) ended
+        # greedy evaluation while summary.json said finished with no word of it
+        eval_ref = run.evaluator.run.remote() if run.evaluator is not None else None
+        lag = [0.0, 0]  # sum, count
+        writer = SummaryWriter(str(run_dir / runlog.TB_DIR))
+        bar = _Progress(steps, state["env_steps"], progress)
+        stopped_by_signal = False
+        status = ray.get(run.coordinator.status.remote())
+        last = (time.perf_counter(), status["env_steps"])
+        fps = 0.0
         eval_file = (runlog.StatsWriter(run_dir / runlog.EVAL_STATS) if cfg.run.eval_every > 0
                      else contextlib.nullcontext())  # no eval.jsonl without greedy evaluation
         with runlog.StatsWriter(run_dir / runlog.STATS) as stats, eval_file as evals:
@@ -396,8 +402,10 @@ def _run_training(cfg, config_name, strategy, steps, seed, run_dir, spec, resume
                     shard_failed = True
                     failure = failure or f"replay shard {i} failed: {_first_line(exc)}"
     finally:
-        bar.close()
-        writer.close()
+        if bar is not None:
+            bar.close()
+        if writer is not None:
+            writer.close()
         run.kill()
     finished = status["env_steps"] >= steps and status["updates"] >= status["final_updates"]
     runlog.atomic_write_json(run_dir / STATE, {"env_steps": status["env_steps"],

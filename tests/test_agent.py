@@ -257,6 +257,12 @@ def test_imagination_bootstraps_from_the_slow_critic_and_the_real_continue(monke
 
 
 def test_task_head_learns_the_label_on_a_fixed_batch():
+    """The task head reaches high accuracy on a fixed batch (issue 4). At task_scale 10: in
+    the test preset the image term (~1470 of a ~1480 loss) dominates the world model's one
+    gradient norm, clipped at 100, so at scale 1 the head gets a small share of each step
+    (accuracy 0.41, 0.51, 0.61, 0.57 after 20, 40, 60, 80 updates, measured 2026-12-15; 0.67,
+    0.97, 0.96, 0.99 at 10). What is tested is that the head can learn the label from (h, z);
+    that the posterior takes it is test_posterior_depends_on_task_prior_does_not's."""
     agent = _agent("loss.task_scale=10")
     b = _batch(seed=1)
     assert agent.loss_metrics(b)["task_accuracy"] < 0.7
@@ -1257,3 +1263,107 @@ def test_is_first_zeroes_the_carried_previous_action(one_thread):
     _, reset = pol(obs, carried, greedy=True)
     for key in fresh:
         assert torch.equal(reset[key], fresh[key]), key
+
+
+def _task_columns(x, k):
+    """The last ``k`` columns of an actor / critic input (a tensor, or OneHotStates)."""
+    full = x.full() if isinstance(x, OneHotStates) else x
+    return full[..., -k:].float()
+
+
+@pytest.mark.parametrize("onehot_states", [False, True])
+def test_actor_and_critic_see_the_start_states_label_at_every_imagined_step(monkeypatch,
+                                                                             onehot_states):
+    """pi(a | h, z, tau) and v(h, z, tau) with the window's label held fixed (issue 4, design
+    7): every input the actor, critic and slow critic get during an update carries, row by
+    row, the label of its start state. (An audit zeroed the label in imagination and every
+    test passed: the label also reaches behaviour through the posterior's z.)"""
+    from mtd.model import fused
+
+    if onehot_states:  # the one-hot state form (OneHotStates) at this size too
+        monkeypatch.setattr(fused, "MIN_ELEMENTS", 0)
+    from mtd.model import behavior
+
+    agent = _agent()
+    names = {id(agent.actor): "actor", id(agent.critic): "critic",
+             id(agent.slow_critic): "slow_critic"}
+    seen = []
+    for name in ("actor", "critic", "slow_critic"):  # the rollout's calls (tensor states)
+        getattr(agent, name).register_forward_pre_hook(
+            lambda mod, args, name=name: seen.append((name, args[0])))
+    heads = behavior._heads
+
+    def spy(mlp, inp, width=None):  # the losses' calls, tensor or one-hot states
+        if width is None and id(mlp) in names:
+            seen.append((names[id(mlp)], inp))
+        return heads(mlp, inp, width)
+
+    monkeypatch.setattr(behavior, "_heads", spy)
+    b = _batch()
+    agent.train_step(b)
+    starts = torch.from_numpy(b["task"].reshape(-1, K)[b["mask"].reshape(-1) > 0])
+    assert {name for name, _ in seen} == {"actor", "critic", "slow_critic"}
+    kinds = set()
+    for name, x in seen:
+        kinds.add(type(x).__name__)
+        cols = _task_columns(x, K)
+        assert cols.shape[-2:] == starts.shape, (name, cols.shape)
+        assert torch.equal(cols, starts.expand_as(cols)), name
+    assert ("OneHotStates" in kinds) == onehot_states, kinds
+    # and the heads use it: another label with the same (h, z) moves both
+    x = seen[0][1]
+    x = (x.full() if isinstance(x, OneHotStates) else x).float().clone()
+    y = x.clone()
+    y[..., -K:] = torch.roll(y[..., -K:], 1, dims=-1)
+    with torch.no_grad():
+        assert not torch.allclose(agent.actor(x), agent.actor(y))
+        assert not torch.allclose(agent.critic(x), agent.critic(y))
+
+
+def test_the_acting_posterior_takes_the_task():
+    """Acting runs q(z | h, x, tau) too: with the same images, resets and weights, another
+    task gives another latent (greedy, the posterior's mean: no sampling in between)."""
+    agent = _agent("run.eval_state_mean=true")
+    obs = _obs(np.random.default_rng(0), 6, [True] * 6)
+    other = {**obs, "task": np.roll(obs["task"], 1, axis=-1)}
+    seen = []
+    agent.actor.register_forward_pre_hook(lambda mod, args: seen.append(args[0]))
+    _, s1 = agent.policy(obs, None, greedy=True)
+    _, s2 = agent.policy(other, None, greedy=True)
+    assert torch.equal(s1["deter"], s2["deter"])  # h_1 comes before x_1 and tau
+    assert not torch.allclose(s1["stoch"], s2["stoch"])
+    # and pi(a | h, z, tau) acts on the task too
+    assert len(seen) == 2
+    for x, o in zip(seen, (obs, other)):
+        assert torch.equal(x[:, -K:].float(), torch.from_numpy(o["task"]))
+
+
+def _record_stepped_norms(agent) -> dict:
+    """{optimiser: the global gradient norm its step() sees}, filled as the agent trains."""
+    stepped = {}
+    for name, opt in agent.optimizers.items():
+        def step(*args, _opt=opt, _name=name, _step=opt.step, **kwargs):
+            grads = [p.grad for g in _opt.param_groups for p in g["params"] if p.grad is not None]
+            stepped[_name] = float(torch.linalg.vector_norm(
+                torch.stack([torch.linalg.vector_norm(g) for g in grads])))
+            return _step(*args, **kwargs)
+        opt.step = step
+    return stepped
+
+
+def test_each_optimiser_clips_its_own_gradient_norm():
+    """optim.grad_clip (100 in the paper preset): the norm each optimiser steps with is at
+    most the clip, and train_step reports the norm before clipping."""
+    clip = 1e-3
+    agent = _agent(f"optim.grad_clip={clip}")
+    stepped = _record_stepped_norms(agent)
+    m = agent.train_step(_batch())
+    assert set(stepped) == {"model", "actor", "critic"}
+    for name in stepped:
+        assert m[f"{name}_grad_norm"] > 10 * clip  # clipping had work to do
+        assert stepped[name] == pytest.approx(clip, rel=1e-4), name
+    loose = _agent("optim.grad_clip=1e9")
+    stepped = _record_stepped_norms(loose)
+    m = loose.train_step(_batch())
+    for name in stepped:  # nothing to clip: the norm stepped with is the reported one
+        assert stepped[name] == pytest.approx(m[f"{name}_grad_norm"], rel=1e-4), name

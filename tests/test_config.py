@@ -37,7 +37,12 @@ def test_paper_preset_is_design_table():
         assert get(cfg, key) == value, key
     raw = yaml.safe_load((CONFIG_DIR / "paper.yaml").read_text())
     listed = {f"{s}.{k}" for s, v in raw.items() for k in v}
-    assert set(PAPER_TABLE) <= listed  # every table entry is written out in the file
+    # the file holds the table and, named here, only what the table leaves to other sections
+    # of the design: Multi-Task Crafter's own settings (section 3), DreamerV2's window
+    # weighting (section 6 is silent; docs/replay.md) and the acting batch (section 8)
+    beyond = {"env.kind", "env.length", "env.health_reward", "env.area",
+              "replay.prioritize_ends", "run.envs_per_actor"}
+    assert listed == set(PAPER_TABLE) | beyond, sorted(listed ^ (set(PAPER_TABLE) | beyond))
 
 
 def test_replay_window_weighting_per_preset():

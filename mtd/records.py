@@ -151,8 +151,8 @@ def validate(record: Mapping[str, Any]) -> int:
     Raises :class:`RecordError` naming the first offending field: a missing or unknown key, a
     wrong dtype or shape, a task completed twice, a non-finite reward, ``assigned`` out of
     ``[0, K)``, a negative ``action`` (a :class:`~mtd.replay.ReplayShard` made with
-    ``num_actions`` also refuses those beyond it), inconsistent ``is_first`` / ``is_last`` flags, or a reset entry (index 0) with an action, a
-    reward or a completion.
+    ``num_actions`` also refuses those beyond it), inconsistent ``is_first`` / ``is_last``
+    flags, or a reset entry (index 0) with an action, a reward or a completion.
     """
     if not isinstance(record, Mapping):
         raise RecordError(f"record must be a dict of arrays, got {type(record).__name__}")

@@ -26,8 +26,9 @@ from the enumerated pairs that have candidates (the same distribution), and if t
 the call raises ``ValueError``.
 
 Capacity: beyond ``capacity_steps`` env steps (T = N - 1 of each episode, design section 4;
-DreamerV2 counts the same) the oldest episodes are evicted (their files deleted). The newest episode is always kept, so a single episode longer than the capacity
-makes the shard exceed it until the next insert.
+DreamerV2 counts the same) the oldest episodes are evicted (their files deleted). The newest
+episode is always kept, so a single episode longer than the capacity makes the shard exceed
+it until the next insert.
 
 The shard is not thread-safe (a Ray actor runs one method at a time).
 """

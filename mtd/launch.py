@@ -26,11 +26,10 @@ import warnings
 from pathlib import Path
 
 from mtd import runlog
-from mtd.cli import OneLineParser
+from mtd.cli import EXIT_USAGE, OneLineParser
 from mtd.config import (ConfigError, apply_overrides, config_from_dict, load_config,
                         same_config, steps_problem)
 
-EXIT_USAGE = 2
 EXIT_FAILED = 1
 DEFAULT_CONFIG = "laptop"
 MAX_SEED = 2**32  # seeds are 0 <= seed < 2**32

@@ -230,7 +230,8 @@ def read_stats(path: str | os.PathLike,
     return out
 
 
-def _unknown_task(line: Mapping[str, Any], known: set, task_names: Sequence[str]) -> str:
+def _unknown_task(line: Mapping[str, Any], known: "set[str] | Mapping[str, int]",
+                  task_names: Sequence[str]) -> str:
     for key in ("completed", "assigned", "completed_while_assigned"):
         for name in line.get(key, ()):
             if name not in known:
@@ -287,12 +288,11 @@ def summaries_from_stats(lines: Iterable[Mapping[str, Any]],
             keys = ("assigned", "completed_while_assigned")
             for j, name in enumerate(task_names):
                 flags["completed"][j] = line.get(_ACH + name, 0) >= 1
+        problem = _unknown_task(line, index, task_names)  # (read_stats names file and line)
+        if problem:
+            raise RunDirError(f"episode {len(out) + 1}: {problem}")
         for key in keys:
             for name in line.get(key, ()):
-                if name not in index:
-                    raise RunDirError(f"stats line of episode {len(out) + 1} names task "
-                                      f"{name!r}, not one of the run's {k} tasks "
-                                      f"({', '.join(task_names[:3])}, ...)")
                 flags[key][index[name]] = True
         out.append({**flags, "length": int(line["length"]), "reward": float(line["reward"])})
     return out

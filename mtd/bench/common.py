@@ -119,15 +119,16 @@ def median_time(fn: Callable[[], object], repeats: int, warmup: int = 1) -> floa
     return statistics.median(times)
 
 
-def check_device(p, device: str | None) -> None:
+def check_device(p, device: str | None):
     """``--device``: a device torch knows and this machine has (``p.error``, exit 2, before
     anything is measured; ``--device cuda`` without CUDA was a traceback after the first
-    lines). None (the config's ``run.device``) passes."""
+    lines). Returns the resolved ``torch.device``; None (the config's ``run.device``) passes
+    and returns None."""
     if device is None:
-        return
+        return None
     from mtd.model.precision import resolve_device
 
     try:
-        resolve_device(device)
+        return resolve_device(device)
     except (ValueError, RuntimeError) as exc:
         p.error(f"--device {device!r}: {' '.join(str(exc).split())}")

@@ -295,11 +295,8 @@ def main(argv: list[str] | None = None) -> int:
                    actions=1, rows=1, nudges=1)
     if args.threads:
         torch.set_num_threads(args.threads)
-    check_device(p, args.device)
-    from mtd.model.precision import resolve_device
-
-    on_cuda = (resolve_device(args.device).type == "cuda" if args.device  # "auto", "cuda:0"
-               else torch.cuda.is_available())
+    device = check_device(p, args.device)  # "auto", "cuda:0" too
+    on_cuda = device.type == "cuda" if device is not None else torch.cuda.is_available()
     if on_cuda:
         # the float32 baseline in IEEE float32: cuDNN convolutions default to TF32, which
         # would make "fp32 eager" (and its nudged spread) partly 10-bit

@@ -649,6 +649,47 @@ def test_policy_matches_agent_policy_given_the_same_weights(precision, fused_nor
     assert bool(fused_calls) == fused_norm
 
 
+@pytest.mark.parametrize("name,change,match", [
+    ("float image in [0, 1]", lambda o: o.update(image=o["image"] / 255.0), "uint8 pixels"),
+    ("image 2 px too large", lambda o: o.update(image=np.zeros((3, 34, 34, 3), np.uint8)),
+     r"shape \(3, 34, 34, 3\).*\(B, 32, 32, 3\)"),
+    ("channels first", lambda o: o.update(image=o["image"].transpose(0, 3, 1, 2)), "shape"),
+    ("int image past 255", lambda o: o.update(image=o["image"].astype(np.int32) + 1), "uint8"),
+    ("task not one-hot", lambda o: o.update(task=np.full((3, K), 0.5, np.float32)), "one-hot"),
+    ("task all zero", lambda o: o.update(task=np.zeros((3, K), np.float32)), "one-hot"),
+    ("task NaN", lambda o: o["task"].__setitem__((0, 0), np.nan), "one-hot"),
+    ("task of K + 1", lambda o: o.update(task=np.eye(K + 1, dtype=np.float32)[:3]),
+     rf"\(3, {K + 1}\).*\(3, {K}\)"),
+    ("is_first of 1 env", lambda o: o.update(is_first=np.array([True])), "is_first"),
+    ("is_first 0.5", lambda o: o.update(is_first=np.full(3, 0.5)), "is_first"),
+    ("no is_first", lambda o: o.pop("is_first"), "lacks 'is_first'"),
+])
+def test_policy_refuses_observations_it_would_misread(name, change, match):
+    """policy() cast or broadcast these into actions without a word (a float image became all
+    zeros, a NaN task made every env take the last action, one env's is_first applied to all);
+    now each is a ValueError naming the key, for the agent and the env actors' Policy alike."""
+    agent = _agent(seed=1)
+    pol = Policy(_cfg(), K, A, IMG, seed=1)
+    pol.set_weights(agent.get_weights())
+    obs = _obs(np.random.default_rng(0), 3, [True, False, True])
+    change(obs)
+    for act in (agent.policy, pol):
+        with pytest.raises(ValueError, match=match):
+            act(obs, None)
+
+
+def test_policy_refuses_a_state_of_other_envs():
+    agent = _agent(seed=1)
+    rng = np.random.default_rng(0)
+    _, state = agent.policy(_obs(rng, 1, [True]), None)  # the state of one env
+    with pytest.raises(ValueError, match="'deter' is for 1 envs, the obs for 3"):
+        agent.policy(_obs(rng, 3, [False] * 3), state)  # was broadcast to all three
+    with pytest.raises(ValueError, match="lacks 'action'"):
+        agent.policy(_obs(rng, 1, [False]), {k: v for k, v in state.items() if k != "action"})
+    actions, _ = agent.policy(_obs(rng, 1, [False]), state)  # the right state still works
+    assert actions.shape == (1,)
+
+
 def test_sampled_actions_follow_the_actor_and_greedy_ones_are_its_mode():
     n = 4000
     one = _obs(np.random.default_rng(0), 1, [True])

@@ -707,6 +707,7 @@ class Encoder(nn.Module):
                  act: str = "elu", norm: str = "layer"):
         super().__init__()
         h, w, c = image_shape
+        self.image_shape = (int(h), int(w), int(c))
         sizes_h, sizes_w = conv_sizes(h, kernels), conv_sizes(w, kernels)
         if min(sizes_h + sizes_w) < 1:
             raise ValueError(f"image shape {tuple(image_shape)} is too small for encoder kernels "

@@ -69,6 +69,48 @@ def to_tensor(x, dtype, device) -> torch.Tensor:
     return torch.from_numpy(arr).to(device)
 
 
+def check_obs(obs: Mapping[str, np.ndarray], state: dict | None,
+              image_shape: tuple[int, int, int], num_tasks: int) -> None:
+    """Refuses, with a ValueError naming the key, what ``policy_step`` would otherwise cast or
+    broadcast into wrong actions without a word: an image that is not (B, H, W, C) of the
+    model's size and an integer type in [0, 255] (a float image in [0, 1] became all zeros,
+    66 x 66 images passed the conv stack), a task that is not (B, K) one-hot (all-zero, NaN),
+    an ``is_first`` that is not (B,) of 0 / 1, a carried state of another batch size (a state
+    of 1 env was broadcast to all B)."""
+    for key in ("image", "task", "is_first"):
+        if key not in obs:
+            raise ValueError(f"policy obs lacks {key!r}; it needs 'image' (B, H, W, C) uint8, "
+                             "'task' (B, K) one-hot and 'is_first' (B,) bool")
+    image, task, first = (np.asarray(obs[k]) for k in ("image", "task", "is_first"))
+    if image.ndim != 4 or tuple(image.shape[1:]) != tuple(image_shape):
+        raise ValueError(f"policy obs 'image' has shape {image.shape}, the model needs "
+                         f"(B, {', '.join(map(str, image_shape))})")
+    if image.dtype.kind not in "iu" or (image.dtype != np.uint8 and image.size
+                                        and (image.min() < 0 or image.max() > 255)):
+        raise ValueError(f"policy obs 'image' must be uint8 pixels in [0, 255], got "
+                         f"{image.dtype}" + ("" if image.dtype.kind in "iu" else
+                                             " (a float image would be cast, not scaled)"))
+    B = image.shape[0]
+    if task.shape != (B, num_tasks):
+        raise ValueError(f"policy obs 'task' has shape {task.shape}, the model needs "
+                         f"({B}, {num_tasks}): B envs' one-hot of K={num_tasks} tasks")
+    if task.dtype.kind not in "biuf" or not (((task == 0) | (task == 1)).all()
+                                              and (task.sum(-1) == 1).all()):
+        raise ValueError("policy obs 'task' must be one-hot in every row (one 1, the rest 0)")
+    if first.shape != (B,) or first.dtype.kind not in "biu" or not (
+            first.dtype == np.bool_ or ((first == 0) | (first == 1)).all()):
+        raise ValueError(f"policy obs 'is_first' must be ({B},) bool (or 0 / 1), got shape "
+                         f"{first.shape} {first.dtype}")
+    if state is not None:
+        for key in ("deter", "stoch", "action"):
+            if key not in state:
+                raise ValueError(f"policy state lacks {key!r}: pass the state the last call "
+                                 "returned, or None when all envs start")
+            if state[key].shape[0] != B:
+                raise ValueError(f"policy state {key!r} is for {state[key].shape[0]} envs, the "
+                                 f"obs for {B}: pass None, or the state of these envs")
+
+
 @torch.no_grad()
 def policy_step(encoder: nn.Module, rssm: RSSM, actor: nn.Module, obs: Mapping[str, np.ndarray],
                 state: dict | None, greedy: bool, generator: torch.Generator,
@@ -76,6 +118,7 @@ def policy_step(encoder: nn.Module, rssm: RSSM, actor: nn.Module, obs: Mapping[s
                 state_mean: bool = False) -> tuple[np.ndarray, dict]:
     """One acting step (see the module docstring). Returns actions (B,) int64 and the state.
     ``greedy``: the actor's mode; ``greedy and state_mean``: the posterior's mode as well."""
+    check_obs(obs, state, encoder.image_shape, rssm.post_task.in_features)
     image = to_tensor(obs["image"], np.uint8, device)
     task = to_tensor(obs["task"], np.float32, device)
     first = to_tensor(obs["is_first"], np.bool_, device)

@@ -147,6 +147,13 @@ def train(cfg: Config, strategy, steps: int, seed: int = 0, agent=None,
         raise ValueError(f"steps must be positive, got {steps}")
     strategy = training_strategy(strategy)
     spec = env_spec(cfg)
+    if agent is not None:  # an A=3 agent trained on a 5-action env without a word
+        have = {"num_tasks": agent.num_tasks, "num_actions": agent.num_actions,
+                "image_shape": tuple(agent.image_shape)}
+        want = {k: tuple(v) if k == "image_shape" else v for k, v in spec.items() if k in have}
+        if have != want:
+            raise ValueError(f"agent was built for {have}, the config's env {cfg.env.kind!r} "
+                             f"has {want}")
     agent = agent if agent is not None else _make_agent(cfg, spec, seed)
     shard = ReplayShard(cfg.replay.capacity, seed=seed, num_actions=spec["num_actions"])
     envs = [make_env(cfg.env, seed=s) for s in train_env_seeds(seed, cfg.run.envs_per_actor)]

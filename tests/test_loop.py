@@ -1,6 +1,8 @@
 """The Ray-free loop's schedule (:func:`mtd.loop.train`) with a stub agent: prefill, update
 count, episode stamps. The learning itself is tests/test_learning.py."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -9,7 +11,10 @@ from mtd.loop import train
 
 
 class StubAgent:
-    """Acts at random, counts updates; ``updates`` may start above 0 (an agent trained before)."""
+    """Acts at random, counts updates; ``updates`` may start above 0 (an agent trained before).
+    Built for the tiny preset's env (train() checks the sizes)."""
+
+    num_tasks, num_actions, image_shape = 4, 5, (32, 32, 3)
 
     def __init__(self, updates: int = 0):
         self.updates = updates
@@ -96,6 +101,8 @@ def test_updates_wait_for_a_window_with_a_candidate_task(monkeypatch):
 
 
 class _StubAgent:
+    num_tasks, num_actions, image_shape = StubAgent.num_tasks, 5, StubAgent.image_shape
+
     def __init__(self):
         self.updates = 0
         self.rng = np.random.default_rng(0)
@@ -106,6 +113,19 @@ class _StubAgent:
     def train_step(self, batch):
         self.updates += 1
         return {"model_loss": 1.0}
+
+
+@pytest.mark.parametrize("attr,value", [("num_actions", 3), ("num_tasks", 5),
+                                        ("image_shape", (64, 64, 3))])
+def test_the_loop_refuses_an_agent_built_for_another_env(attr, value):
+    """An agent of 3 actions trained on the 5-action env without a word (it never took actions
+    3 and 4); other sizes failed inside the first policy call."""
+    stub = StubAgent()
+    setattr(stub, attr, value)
+    with pytest.raises(ValueError, match=f"agent was built for .*'{attr}': "
+                                         f"{re.escape(repr(value))}.*env 'tiny' has"):
+        train(load_config("tiny"), "cpa", 50, seed=0, agent=stub)
+    assert stub.acted == stub.updates == 0
 
 
 def test_the_loop_samples_with_the_configured_strategy_capacity_and_weighting(monkeypatch):

@@ -865,6 +865,16 @@ def _changed(**arrays):
     (lambda: _changed(is_first=lambda f: f * 0.5), "'is_first' must hold bool values"),
     (lambda: _changed(mask=lambda m: m.astype(str)), "'mask' must be float32"),
     (lambda: _changed(reward=lambda r: r + np.inf), "'reward' holds non-finite values"),
+    # a cont of 5 gave a negative Bernoulli log-loss, a mask of -1 zero task losses, a mask
+    # of 0.5 started imagination as 1 did
+    (lambda: _changed(cont=lambda c: c * 5), "'cont' must be 0 or 1 at every step, got "
+                                             "values 0 to 5"),
+    (lambda: _changed(mask=lambda m: m - 1), "'mask' must be 0 or 1"),
+    (lambda: _changed(mask=lambda m: m * 0.5), "'mask' must be 0 or 1"),
+    (lambda: _changed(valid=lambda v: v * 0.5), "'valid' must be 0 or 1"),
+    (lambda: {k: v[:0] for k, v in _batch().items()}, "B=0 windows of L=16 steps"),
+    (lambda: {k: v[:, :0] for k, v in _batch().items() if k in BATCH_KEYS},
+     "B=8 windows of L=0 steps"),
 ])
 def test_train_step_refuses_a_batch_off_the_contract(batch, match):
     agent = _agent()

@@ -9,9 +9,9 @@ key              shape, dtype        meaning
 ``action``       (B, L) int64        action taken at s - 1 that led to x_s (0 at episode start)
 ``task``         (B, L, K) float32   one-hot label of the window (the same at every step)
 ``reward``       (B, L) float32      the label's reward on arriving at x_s
-``cont``         (B, L) float32      1 - task-terminal
-``mask``         (B, L) float32      weight of reward, continue and task losses; imagination
-                                     starts only where 1
+``cont``         (B, L) float32      1 - task-terminal (0 or 1)
+``mask``         (B, L) float32      0 or 1: weight of reward, continue and task losses;
+                                     imagination starts only where 1
 ``valid``        (B, L) float32      1 on real steps, 0 on padding (image and KL losses)
 ``is_first``     (B, L) bool         episode start: the latent state resets here
 ===============  ==================  ==========================================================
@@ -131,6 +131,9 @@ def batch_to_tensors(batch: Mapping[str, np.ndarray], device: torch.device,
     shape = tuple(np.shape(batch["action"]))
     if len(shape) != 2:
         raise ValueError(f"batch 'action' must have shape (B, L), got {shape}")
+    if 0 in shape:
+        raise ValueError(f"batch has B={shape[0]} windows of L={shape[1]} steps; needs "
+                         "B, L >= 1")
     image = np.shape(batch["image"])
     task = np.shape(batch["task"])
     want = {key: shape for key in BATCH_KEYS}
@@ -156,6 +159,10 @@ def batch_to_tensors(batch: Mapping[str, np.ndarray], device: torch.device,
                                               and action.max() >= num_actions)):
         raise ValueError(f"batch 'action' must lie in [0, {num_actions or 'A'}), got values "
                          f"{action.min()} to {action.max()}")
+    for key in ("cont", "mask", "valid"):  # design section 6: a step is masked or not
+        if not np.isin(out[key], (0.0, 1.0)).all():
+            raise ValueError(f"batch {key!r} must be 0 or 1 at every step, got values "
+                             f"{out[key].min():g} to {out[key].max():g}")
     t = out["task"]
     if t.size and not (np.isin(t, (0.0, 1.0)).all() and (t.sum(-1) == 1.0).all()):
         raise ValueError("batch 'task' must be a one-hot label at every step")

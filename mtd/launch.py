@@ -315,7 +315,7 @@ def _check_checkpoint(plan: dict, spec: dict) -> int:
     from mtd.runtime.actors import CHECKPOINT
 
     path = plan["run_dir"] / runlog.CHECKPOINT_DIR / CHECKPOINT
-    if not path.is_file():
+    if not path.exists():  # (a directory there is refused by check_file)
         return 0  # stopped before its first checkpoint: the learner starts afresh
     try:
         return check_file(path, plan["cfg"].model, spec["num_tasks"], spec["num_actions"],

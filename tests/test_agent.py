@@ -499,6 +499,9 @@ def test_checkpoint_errors_name_the_path(tmp_path):
     missing = tmp_path / "nope.mtd"
     with pytest.raises(FileNotFoundError, match="nope.mtd"):
         a.load(missing)
+    (tmp_path / "dir.mtd").mkdir()  # "does not exist", said of a directory that does
+    with pytest.raises(ValueError, match="'.*dir.mtd' is a directory, not a checkpoint file"):
+        a.load(tmp_path / "dir.mtd")
     path = tmp_path / "a.mtd"
     a.save(path)
     data = bytearray(path.read_bytes())
@@ -572,6 +575,9 @@ def test_a_checkpoint_with_a_valid_checksum_but_wrong_contents_is_refused_whole(
         "stray-moment": (lambda d: d["optim"]["actor"].update({"999": {}}),
                          "optimiser 'actor' has state for parameter '999'"),
         "no-updates": (lambda d: d["meta"].pop("updates"), "malformed: .*'updates'"),
+        # read "malformed: missing 'int' object has no attribute 'get'"
+        "meta-int": (lambda d: d.__setitem__("meta", 5),
+                     "malformed: a section holds the wrong kind of value"),
         "bad-seed": (lambda d: d["meta"].__setitem__("seed", "x"), "its seed is 'x', not a"),
         # (a review's crafted files: each changed the agent before failing, or loaded)
         "act-rng-size": (lambda d: d["rng"].__setitem__("act", np.zeros(10, np.uint8)),

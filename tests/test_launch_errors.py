@@ -375,6 +375,11 @@ def test_resume_checks_the_checkpoint_before_anything_starts(clean_env, capsys):
     assert launch.main(["--resume", str(run)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "is corrupt or truncated" in err, err
+    (run / "checkpoints" / "latest.ckpt").unlink()  # a directory there read as "no
+    (run / "checkpoints" / "latest.ckpt").mkdir()   # checkpoint yet": a fresh learner
+    assert launch.main(["--resume", str(run)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "is a directory, not a checkpoint file" in err, err
     assert not ray.is_initialized()
 
 

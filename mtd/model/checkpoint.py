@@ -239,8 +239,11 @@ def _array(where: str, what: str, value, dtype: str, shape, need: str) -> None:
 def _checked(path: Path, data: Any, meta: dict, layout, scalers=()) -> None:
     try:
         _check(path, data, meta, layout, scalers)
-    except (KeyError, TypeError, AttributeError) as exc:
+    except KeyError as exc:
         raise ValueError(f"checkpoint {str(path)!r} is malformed: missing {exc}") from None
+    except (TypeError, AttributeError) as exc:  # e.g. "meta": 5 read "missing 'int' object..."
+        raise ValueError(f"checkpoint {str(path)!r} is malformed: a section holds the wrong "
+                         f"kind of value ({exc})") from None
 
 
 def _tensor(a: np.ndarray) -> torch.Tensor:
@@ -248,6 +251,8 @@ def _tensor(a: np.ndarray) -> torch.Tensor:
 
 
 def _read(path: Path) -> Any:
+    if path.is_dir():
+        raise ValueError(f"checkpoint {str(path)!r} is a directory, not a checkpoint file")
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
     try:

@@ -362,7 +362,9 @@ def load_config(name_or_path: str | Path = "laptop", overrides: Iterable[str] = 
 def _load_file(name_or_path: str | Path, seen: tuple) -> Config:
     path = resolve_config(name_or_path)
     if path.resolve() in seen:
-        raise ConfigError(f"config file {str(path)!r} is its own base (a cycle of 'base:')")
+        chain = " -> ".join(str(p) for p in seen + (path.resolve(),))
+        raise ConfigError(f"config file {str(path)!r} is its own base (a cycle of 'base:': "
+                          f"{chain})")
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:  # unreadable, a directory, not UTF-8
@@ -390,7 +392,10 @@ def _load_file(name_or_path: str | Path, seen: tuple) -> Config:
             raise ConfigError(f"config file {str(path)!r}, base: {name!r}: {exc}") from None
         base = _load_file(target, seen + (path.resolve(),))
     # checked once, by load_config, after the files that build on it and the overrides
-    return config_from_dict(data, base, check=False)
+    try:
+        return config_from_dict(data, base, check=False)
+    except ConfigError as exc:  # a base's bad value read as if the user's own file had it
+        raise ConfigError(f"config file {str(path)!r}: {exc}") from None
 
 
 _INT, _FLOAT = "tag:yaml.org,2002:int", "tag:yaml.org,2002:float"

@@ -194,6 +194,20 @@ def test_base_presets(tmp_path):
     loop.write_text("base: loop.yaml\n")
     with pytest.raises(ConfigError, match="its own base"):
         load_config(loop)
+    (tmp_path / "a.yaml").write_text("base: b.yaml\n")  # the message named a.yaml only
+    (tmp_path / "b.yaml").write_text("base: a.yaml\n")
+    with pytest.raises(ConfigError, match=r"a cycle of 'base:': .*a\.yaml -> .*b\.yaml -> "
+                                          r".*a\.yaml\)"):
+        load_config(tmp_path / "a.yaml")
+    # a base's bad value is named with the file that has it, not read as the user's own
+    (tmp_path / "s.yaml").write_text("replay:\n  batch: eight\n")
+    (tmp_path / "t.yaml").write_text("base: s.yaml\nmodel:\n  deter: 80\n")
+    with pytest.raises(ConfigError, match=r"config file '.*s\.yaml': config key 'replay.batch' "
+                                          "expects int"):
+        load_config(tmp_path / "t.yaml")
+    (tmp_path / "u.yaml").write_text("modle:\n  deter: 80\n")
+    with pytest.raises(ConfigError, match=r"config file '.*u\.yaml': .*modle"):
+        load_config(tmp_path / "u.yaml")
     bad = tmp_path / "bad.yaml"
     bad.write_text("base: nope\n")
     with pytest.raises(ConfigError, match="unknown config 'nope'") as err:

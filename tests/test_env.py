@@ -258,10 +258,61 @@ def test_first_assignment_uniform_and_custom_distribution():
     assert {env.reset(seed=s)[1]["assigned"] for s in range(40)} == {2, 5}
 
 
-@pytest.mark.parametrize("bad", [[1.0] * 21, [-1.0] + [1.0] * 21, [0.0] * 22, [np.nan] * 22])
+@pytest.mark.parametrize("bad", [[1.0] * 21, [-1.0] + [1.0] * 21, [0.0] * 22, [np.nan] * 22,
+                                 "uniform", {1: 2}, [1e308] * 22])  # NumPy's errors; an inf sum
 def test_bad_assignment_distribution(bad):
     with pytest.raises(ValueError, match="assignment must be 22"):
-        MultiTaskCrafter(assignment=bad)
+        MultiTaskCrafter(area=(8, 8), assignment=bad)
+
+
+def test_render_is_the_observation_and_leaves_the_game_alone():
+    """Crafter's render() draws its night noise from the world's random stream: an env
+    rendered at every step (a video wrapper) played another episode from the night on (step
+    149 here) and its frames were not the observations."""
+    plain = MultiTaskCrafter(area=(32, 32), seed=1)
+    shown = MultiTaskCrafter(area=(32, 32), seed=1, render_mode="rgb_array")
+    with pytest.raises(RuntimeError, match=r"render\(\) called before reset\(\)"):
+        shown.render()
+    a, _ = plain.reset()
+    b, _ = shown.reset()
+    actions = np.random.default_rng(0).integers(0, 17, 300)
+    for t, action in enumerate(actions):
+        frame = shown.render()
+        assert np.array_equal(frame, b["image"]), t
+        frame[:] = 0  # a copy
+        assert np.array_equal(a["image"], b["image"]) and np.array_equal(a["task"], b["task"]), t
+        a, _, done_a, cut_a, _ = plain.step(action)
+        b, _, done_b, cut_b, _ = shown.step(action)
+        if done_a or cut_a:
+            assert (done_a, cut_a) == (done_b, cut_b)
+            break
+    assert t >= 200, t  # nights start at step ~150 of Crafter's 300-step day
+    assert MultiTaskCrafter(area=(8, 8)).render() is None  # no render_mode
+
+
+def test_crafter_envs_refuse_to_be_copied_and_check_fast_worldgen():
+    import copy
+    import pickle
+
+    env = MultiTaskCrafter(area=(8, 8), seed=0)
+    with pytest.raises(TypeError, match="cannot be copied"):  # the copy reset our world
+        copy.deepcopy(env)
+    with pytest.raises(TypeError, match="cannot be pickled"):
+        pickle.dumps(env)
+    for bad in ("no", "False", 0, None):  # bool("no") turned the compiled generator on
+        with pytest.raises(ValueError, match="fast_worldgen must be True or False"):
+            MultiTaskCrafter(area=(8, 8), fast_worldgen=bad)
+    assert MultiTaskCrafter(area=(8, 8), fast_worldgen=np.bool_(False)).fast_worldgen is False
+
+
+def test_step_before_reset_says_so():
+    from mtd.envs import TinyMultiTask
+
+    for env in (MultiTaskCrafter(area=(8, 8)), TinyMultiTask()):
+        with pytest.raises(RuntimeError, match=r"step\(\) called before reset\(\)"):
+            env.step(0)
+        env.reset(seed=0)
+        env.step(0)  # and after a reset it steps
 
 
 def test_bad_constructor_args():

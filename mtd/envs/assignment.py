@@ -89,12 +89,24 @@ def check_distribution(p: Sequence[float] | None, k: int) -> np.ndarray:
     """A valid probability vector over ``k`` tasks, uniform when ``p`` is None."""
     if p is None:
         return np.full(k, 1.0 / k)
-    arr = np.asarray(p, dtype=np.float64)
-    if arr.shape != (k,) or not np.all(np.isfinite(arr)) or np.any(arr < 0) or arr.sum() <= 0:
-        raise ValueError(
-            f"assignment must be {k} non-negative finite weights with a positive sum, got {p!r}"
-        )
+    try:  # 'uniform' or {1: 2} failed inside NumPy, naming no argument
+        arr = np.asarray(p, dtype=np.float64)
+    except (TypeError, ValueError):
+        arr = None
+    with np.errstate(over="ignore"):
+        if (arr is None or arr.shape != (k,) or not np.all(np.isfinite(arr)) or np.any(arr < 0)
+                or not 0 < arr.sum() < np.inf):  # 22 x 1e308 summed to inf: all-zero weights
+            raise ValueError(f"assignment must be {k} non-negative finite weights with a "
+                             f"positive finite sum, got {p!r}")
     return arr / arr.sum()
+
+
+def check_can_step(started: bool, done: bool) -> None:
+    """The RuntimeError of a ``step()`` before the first ``reset()`` or after the episode's end."""
+    if not started:
+        raise RuntimeError("step() called before reset()")
+    if done:
+        raise RuntimeError("step() called on a finished episode; call reset() first")
 
 
 class TaskAssignment:

@@ -28,8 +28,8 @@ import numpy as np
 from gymnasium import spaces
 
 from mtd.envs import worldgen
-from mtd.envs.assignment import (TaskAssignment, check_action, check_count, check_pair,
-                                 check_seed)
+from mtd.envs.assignment import (TaskAssignment, check_action, check_can_step, check_count,
+                                 check_pair, check_seed)
 from mtd.tasks import NUM_TASKS, TASKS
 
 __all__ = ["MIN_SIZE", "MultiTaskCrafter", "make_deterministic"]
@@ -90,6 +90,8 @@ class MultiTaskCrafter(gym.Env):
                                                                         "pixels")
         self._env = crafter.Env(area=area, size=size, length=None, seed=0)
         make_deterministic(self._env)
+        if not isinstance(fast_worldgen, (bool, np.bool_)):  # "no" meant True
+            raise ValueError(f"fast_worldgen must be True or False, got {fast_worldgen!r}")
         self.fast_worldgen = bool(fast_worldgen) and worldgen.install(self._env)
         self.action_names = tuple(self._env.action_names)
         self.task_names = TASKS
@@ -101,7 +103,8 @@ class MultiTaskCrafter(gym.Env):
         self.action_space = spaces.Discrete(len(self.action_names))
         self._health = 0
         self._steps = 0
-        self._done = True
+        self._started, self._done = False, True
+        self._image = None  # the last observation's image: what render() returns
 
     # -- gymnasium API ------------------------------------------------------------------------
 
@@ -117,7 +120,7 @@ class MultiTaskCrafter(gym.Env):
         self._tasks.reset(self.np_random)
         self._health = self._env._player.health
         self._steps = 0
-        self._done = False
+        self._started, self._done = True, False
         info = {
             "assigned": self._tasks.assigned,
             "achievements": dict.fromkeys(TASKS, 0),
@@ -128,8 +131,7 @@ class MultiTaskCrafter(gym.Env):
         return self._obs(image), info
 
     def step(self, action):
-        if self._done:
-            raise RuntimeError("step() called on a finished episode; call reset() first")
+        check_can_step(self._started, self._done)
         image, _, _, cinfo = self._env.step(check_action(action, len(self.action_names)))
         self._steps += 1
         achievements = cinfo["achievements"]
@@ -154,9 +156,22 @@ class MultiTaskCrafter(gym.Env):
         return self._obs(image), float(rewards[acted_under]), terminated, truncated, info
 
     def render(self):
-        if self.render_mode == "rgb_array":
-            return self._env.render()
-        return None
+        """The last observation's image (a copy) under ``render_mode='rgb_array'``. Not
+        Crafter's ``render()``: at night that draws its noise from the world's random stream,
+        so rendering every step (a video wrapper) changed the creatures' moves and the episode
+        it recorded, and its frame was not the observation's."""
+        if self.render_mode != "rgb_array":
+            return None
+        if self._image is None:
+            raise RuntimeError("render() called before reset()")
+        return self._image.copy()
+
+    def __deepcopy__(self, memo):  # make_deterministic and worldgen patch this env's world
+        raise TypeError("MultiTaskCrafter cannot be copied (its copy would reset the "
+                        "original's world): make another with the same seed")
+
+    def __getstate__(self):
+        raise TypeError("MultiTaskCrafter cannot be pickled: make another with the same seed")
 
     # -- helpers ------------------------------------------------------------------------------
 
@@ -171,6 +186,7 @@ class MultiTaskCrafter(gym.Env):
         return self._tasks.completed.copy()
 
     def _obs(self, image: np.ndarray) -> dict:
+        self._image = image
         return {"image": image, "task": self._tasks.onehot()}
 
 

@@ -22,8 +22,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from mtd.envs.assignment import (TaskAssignment, check_action, check_count, check_pair,
-                                 check_seed)
+from mtd.envs.assignment import (TaskAssignment, check_action, check_can_step, check_count,
+                                 check_pair, check_seed)
 
 __all__ = ["TinyMultiTask"]
 
@@ -72,7 +72,7 @@ class TinyMultiTask(gym.Env):
         self.action_space = spaces.Discrete(5)
         self._cell = min(self._size) // grid
         self._pos = np.array([grid // 2, grid // 2])
-        self._steps, self._done = 0, True
+        self._steps, self._started, self._done = 0, False, True
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         # The constructor's seed stands for the first reset's; a seed given there wins.
@@ -81,7 +81,7 @@ class TinyMultiTask(gym.Env):
         self._default_seed = None  # after a reset that took it
         self._pos = np.array([self._grid // 2, self._grid // 2])
         self._tasks.reset(self.np_random)
-        self._steps, self._done = 0, False
+        self._steps, self._started, self._done = 0, True, False
         info = {"assigned": self._tasks.assigned,
                 "task_rewards": np.zeros(self.num_tasks, np.float32),
                 "task_completed": np.zeros(self.num_tasks, bool), "discount": 1.0,
@@ -89,8 +89,7 @@ class TinyMultiTask(gym.Env):
         return self._obs(), info
 
     def step(self, action):
-        if self._done:
-            raise RuntimeError("step() called on a finished episode; call reset() first")
+        check_can_step(self._started, self._done)
         move = _MOVES[check_action(action, len(_MOVES))]
         self._steps += 1
         self._pos = np.clip(self._pos + move, 0, self._grid - 1)

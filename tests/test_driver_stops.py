@@ -30,7 +30,7 @@ HARNESS = textwrap.dedent('''
     cfg = load_config("test")
     runlog.write_run_info(run_dir, runlog.make_run_info("cpa", 0, cfg, "test", 1000, TASKS))
     runlog.atomic_write_json(run_dir / "state.json", {"env_steps": 100, "updates": 3})
-    events = []
+    events, logs = [], []
 
     class Ref:
         def __init__(self, value, ready=lambda: True):
@@ -89,7 +89,16 @@ HARNESS = textwrap.dedent('''
     evaluator = None
     if mode == "eval":
         evaluator = actor("eval", run=types.SimpleNamespace(remote=lambda: Ref(failing_eval)))
-    run = drv.Run(coordinator, [shard], learner, [env], evaluator)
+    envs = [env]
+    if mode == "pending":  # a second env actor that a cluster without the CPUs never placed
+        def never():
+            raise AssertionError("ray.get on an actor task that never ends")
+
+        envs[0] = actor("env", run=types.SimpleNamespace(  # took every step and returned
+            remote=lambda: Ref({"node_id": "n", "version": 3})))
+        envs.append(actor("env-pending", run=types.SimpleNamespace(
+            remote=lambda: Ref(never, ready=lambda: False))))
+    run = drv.Run(coordinator, [shard], learner, envs, evaluator)
 
     def start_actors(*args, **kwargs):
         if mode == "startup":
@@ -110,7 +119,7 @@ HARNESS = textwrap.dedent('''
             return real(path, obj)
 
         drv.runlog.atomic_write_json = atomic_write_json
-    if mode == "eval":  # the learner ends the run after a few polls
+    if mode in ("eval", "pending"):  # the learner ends the run after a few polls
         polls = []
         learner.run = types.SimpleNamespace(remote=lambda: Ref(
             info, ready=lambda: polls.append(1) or len(polls) > 5))
@@ -118,10 +127,10 @@ HARNESS = textwrap.dedent('''
     try:
         drv.run_training(cfg, "test", "cpa", 1000, 0, run_dir, {"task_names": list(TASKS)},
                          resume=True, progress=False, poll_s=0.01, checkpoint_updates=3,
-                         log=lambda *a: None)
+                         log=lambda *a: logs.append(str(a[0]).strip()))
     except drv.RunError as exc:
         out["error"] = str(exc)
-    out["events"] = events
+    out["events"], out["logs"] = events, logs
     print(json.dumps(out))
 ''')
 
@@ -165,3 +174,26 @@ def test_an_evaluator_error_is_named_in_the_summary(tmp_path):
     out, summary = _drive(tmp_path, "eval")
     assert "error" not in out
     assert summary["eval_error"] == "RuntimeError: eval bug", summary.get("eval_error")
+
+
+def test_an_env_actor_never_placed_does_not_hold_the_run_for_ever(tmp_path):
+    """On a cluster with fewer CPUs than the run asks for, one env actor was never placed;
+    the others took every step and the learner ended, and the driver's ray.get on the
+    pending actor's task waited for ever: no summary.json, no exit."""
+    out, summary = _drive(tmp_path, "pending")
+    assert "error" not in out
+    assert summary is not None and summary["error"] is None
+    assert any("env actor(s) [1] had not returned" in line for line in out["logs"]), out["logs"]
+    assert "kill env-pending" in out["events"]
+
+
+def test_a_cluster_short_of_cpus_is_named_before_the_actors_start():
+    from mtd.config import load_config
+    from mtd.runtime.driver import cpu_shortfall
+
+    run = load_config("paper").run  # 2 env actors and a 1-CPU learner
+    assert run.num_env_actors == 2 and run.learner_cpus == 1
+    warning = cpu_shortfall(run, {"CPU": 2.0})
+    assert warning.startswith("warning: the cluster has 2 CPUs, this run's actors ask for 3")
+    assert cpu_shortfall(run, {"CPU": 3.0}) is None
+    assert cpu_shortfall(load_config("laptop").run, {"CPU": 2.0}) is None  # a 2-core laptop

@@ -36,6 +36,10 @@ from mtd.runtime.coordinator import Coordinator
 
 STATE = "state.json"
 RESTART = {"max_restarts": -1, "max_task_retries": -1}
+# how long the driver waits for the env actors' tasks once the learner has ended (they have
+# no steps left to take, only their last sends): one that a cluster without the CPUs never
+# placed never returns, and ray.get on it kept the driver, and the run, for ever
+ENV_END_TIMEOUT_S = 300.0
 
 
 class RunError(RuntimeError):
@@ -152,10 +156,28 @@ def actor_name(run_dir: Path, role: str) -> str:
     return f"mtd:{Path(run_dir).resolve()}:{role}"
 
 
+def cpu_shortfall(run, resources: dict) -> str | None:
+    """A warning when a cluster has fewer CPUs now than the run's actors ask for (the env
+    actors one each, the learner ``run.learner_cpus``): those beyond wait to be placed, and
+    without an autoscaler to add nodes they never are. None when it fits."""
+    need = run.num_env_actors + learner_options(run, resources)["num_cpus"]
+    have = resources.get("CPU", 0)
+    if need <= have:
+        return None
+    return (f"warning: the cluster has {have:g} CPUs, this run's actors ask for {need:g} "
+            f"({run.num_env_actors} env actors x 1, the learner {run.learner_cpus}): the "
+            "ones beyond wait until an autoscaler adds nodes, or never; lower "
+            "run.num_env_actors or add nodes")
+
+
 def start_actors(cfg: Config, spec: dict, strategy: str, run_dir: Path, seed: int,
-                 budget: int, inserts: int = 0, updates: int = 0, segment: int = 0) -> Run:
+                 budget: int, inserts: int = 0, updates: int = 0, segment: int = 0,
+                 log=print) -> Run:
     cfg_dict = config_to_dict(cfg)
     r = cfg.run
+    short = cpu_shortfall(r, ray.cluster_resources())
+    if short:
+        log(short)
     name = lambda role: {"name": actor_name(run_dir, role)}  # noqa: E731
     coordinator = ray.remote(num_cpus=0)(Coordinator).options(**name("coordinator")).remote(
         r.train_every, cfg.replay.prefill, budget, r.ratio_tolerance, inserts, updates)
@@ -265,7 +287,7 @@ def _run_training(cfg, config_name, strategy, steps, seed, run_dir, spec, resume
             strategy, seed, cfg, config_name, steps, spec["task_names"]))
         state, updates, segment = {"env_steps": 0}, 0, 0
     run = start_actors(cfg, spec, strategy, run_dir, seed, steps, state["env_steps"], updates,
-                       segment)
+                       segment, log=log)
     writer = bar = None  # (made in the try: a failure there still kills the actors)
     try:
         learner_ref = run.learner.run.remote()
@@ -382,7 +404,15 @@ def _run_training(cfg, config_name, strategy, steps, seed, run_dir, spec, resume
                 log(f"\nstopping: {failure}")
                 ray.get(run.coordinator.stop.remote())  # the env actors wait on it otherwise
             actor_infos = []
+            _, late = (ray.wait(env_refs, num_returns=len(env_refs), timeout=ENV_END_TIMEOUT_S)
+                       if env_refs else ([], []))
+            if late:  # never placed (see cpu_shortfall) or stuck: killed with the rest below
+                log(f"\nenv actor(s) {sorted(env_of[ref] for ref in late)} had not returned "
+                    f"{ENV_END_TIMEOUT_S:g} s after the learner ended (never placed, for want "
+                    "of CPUs?): left out of the summary")
             for ref in env_refs:
+                if ref in late:
+                    continue
                 try:
                     actor_infos.append(ray.get(ref))
                 except Exception as exc:

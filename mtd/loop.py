@@ -133,8 +133,9 @@ def train(cfg: Config, strategy, steps: int, seed: int = 0, agent=None,
     loop keeps ``(env_steps - prefill) // train_every`` updates done; until the first
     episode has finished there is nothing to sample, and while no window of replay has a
     candidate task of ``strategy`` (e.g. ``fc`` before any task was completed) none can be
-    drawn: the loop goes on collecting, and the updates owed by then run at once, as the
-    Ray learner waits for the same reason.
+    drawn: the loop goes on collecting, and the updates owed by then run at once. (The Ray
+    learner waits for a first episode too, but fails when no shard has a candidate window:
+    its env actors are held to the train ratio and could not collect on, docs/runtime.md.)
 
     ``agent`` (default: a new one from ``seed``) may be one trained before: it goes on from its
     own counters, but the loop's replay is new, so the random prefill and the update

@@ -81,8 +81,9 @@ def stream_seed(stream: int, seed: int, index: int, segment: int, nonce: int) ->
 
 
 def _restart_nonce() -> int:
-    """0 in a first start; for an actor Ray restarted, a number no other restart draws (the
-    time in seconds modulo 1000 repeated for two restarts in one second, or 1000 s apart)."""
+    """0 in a first start; for an actor Ray restarted, a random 56-bit number (plus one), so
+    no two restarts draw the same seeds (a time-based nonce repeated for two restarts in one
+    second, or 1000 s apart)."""
     return _restarted() * (1 + int.from_bytes(os.urandom(7), "little"))
 
 
@@ -203,6 +204,9 @@ class EnvActor:
         lacks: wait for them, re-checking every second (a restarting learner publishes its
         checkpoint's weights at once; one restored from no checkpoint resets the count to 0)."""
         while self.policy is None and ray.get(self.coordinator.expects_weights.remote()):
+            wait = self._retry_at - time.monotonic()
+            if wait > 0:  # the weights held were a dead learner's: latest() answers them at
+                time.sleep(wait)  # once, and this asked 20,000 times a second
             self._take(ray.get(self.coordinator.latest.remote(self.version, timeout=1.0,
                                                               have_epoch=self.epoch)))
 
@@ -435,9 +439,10 @@ class Learner:
             self._sizes[i] = size[self._size_key]
             if part is not None:
                 parts.append(decode(part))
-            elif size.get("candidates", True) is False:
-                self._barren[i] = f"shard {i}: {size['error']}"
+            else:  # no candidate window, or emptied (its directory lost): not a short batch
                 whole = False
+                if size.get("candidates", True) is False:
+                    self._barren[i] = f"shard {i}: {size['error']}"
         return _concat(parts) if parts and whole else None
 
     def _wait_for_data(self) -> None:
@@ -480,7 +485,13 @@ class Learner:
                 batch = self._gather(pending)
                 pending = self._request()  # the next batch is sampled while we train
                 if batch is None:
+                    # every shard empty (their directories lost): retried for ever, and a
+                    # Ctrl-C never reached this loop
+                    if ray.get(self.coordinator.status.remote())["stopped"]:
+                        break
                     time.sleep(0.1)
+            if batch is None:
+                break
             t1 = time.perf_counter()
             self.wait_s += t1 - t0
             metrics = self.agent.train_step(batch)

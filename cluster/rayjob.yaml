@@ -4,7 +4,7 @@
 # write into the run directory).
 #
 #   kubectl apply -f cluster/rayjob.yaml
-#   kubectl logs -f job/mtd-ac-seed0             # the driver's output (K8sJobMode)
+#   kubectl logs -f job/mtd-ac-seed0             # the driver's start line and final table
 #   kubectl delete rayjob mtd-ac-seed0
 #
 # For another strategy, seed or budget edit metadata.name and the entrypoint. Resources are
@@ -19,6 +19,11 @@ spec:
   entrypoint: >-
     python -m mtd.launch --strategy ac --config paper --set run.device=cuda --steps 200000 --seed 0
     --logdir /mnt/runs/ac-seed0 --no-progress
+  # a stop through the dashboard (ray job stop) sends SIGTERM and SIGKILL 3 s later unless the
+  # job's environment says otherwise: 300 s leave the learner its final checkpoint
+  runtimeEnvYAML: |
+    env_vars:
+      RAY_JOB_STOP_WAIT_TIME_S: "300"
   submissionMode: K8sJobMode
   shutdownAfterJobFinishes: true
   ttlSecondsAfterFinished: 600

@@ -185,6 +185,9 @@ def test_rayjob_is_a_kuberay_job_that_runs_mtd_launch():
     spec = job["spec"]
     assert spec["shutdownAfterJobFinishes"] is True
     assert spec["rayClusterSpec"]["authOptions"] == {"mode": "token"}
+    # a stop leaves the learner time for its final checkpoint (Ray's default: SIGKILL at 3 s)
+    runtime_env = yaml.safe_load(spec["runtimeEnvYAML"])
+    assert int(runtime_env["env_vars"]["RAY_JOB_STOP_WAIT_TIME_S"]) >= 120
     args = entrypoint_args()
     try:
         from mtd import launch

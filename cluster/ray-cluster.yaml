@@ -4,17 +4,20 @@
 #   ray up cluster/ray-cluster.yaml               # from the repository root
 #   ray attach cluster/ray-cluster.yaml           # a shell on the head, then for example
 #   python -m mtd.sweep --strategies nr,fc,cpa,aa,ac,all --seeds 3 --steps 200000 \
-#       --set run.device=cuda --logdir /mnt/runs/sweep --address auto --parallel 6
+#       --set run.device=cuda --set run.shard_resource=replay --logdir /mnt/runs/sweep \
+#       --address auto --parallel 6
 #   (run.device=cuda: the learner asks for a GPU even before a gpu_worker is up, so the
-#   autoscaler starts one; auto would take the CPU of a cluster with no GPU node yet)
+#   autoscaler starts one; auto would take the CPU of a cluster with no GPU node yet.
+#   run.shard_resource=replay: the shards and the evaluator ask for the workers' `replay`
+#   resource; without it all the sweep's shards go to the head, the only node after ray up)
 #   ray down cluster/ray-cluster.yaml
 #
 # Node types (a run of configs/paper.yaml asks for one GPU and run.learner_cpus CPUs for the
 # learner, one CPU per env actor, and 0-CPU replay shards that still do the sampling work):
-#   head       CPU 0: the drivers (mtd.launch / mtd.sweep) only, no actors
+#   head       CPU 0, no `replay`: the drivers (mtd.launch / mtd.sweep) and coordinators only
 #   gpu_worker 1 GPU, 8 CPUs, custom resource `learner: 1`; mtd.runtime puts the learner on a
 #              node with the `learner` resource when the cluster has one (one learner per GPU)
-#   cpu_worker 8 CPUs for env actors and replay shards
+#   cpu_worker 8 CPUs for env actors; both workers define `replay` for the shards and evaluator
 # Every node mounts the same shared file system at /mnt/runs: a run directory is written by
 # the driver (stats.jsonl, summary.json, tb/), the learner (checkpoints/) and the shards
 # (replay/) on different nodes. Replace the EFS file system below with yours.
@@ -51,7 +54,7 @@ available_node_types:
   gpu_worker:
     min_workers: 0
     max_workers: 6                        # one run per GPU: 6 runs of the sweep at once
-    resources: {CPU: 8, GPU: 1, learner: 1}
+    resources: {CPU: 8, GPU: 1, learner: 1, replay: 100}
     node_config:
       InstanceType: g5.2xlarge            # 8 vCPU, 32 GiB, 1 NVIDIA A10G (24 GiB)
       # Without an ImageId Ray 2.61 boots its default AMI, "AWS Deep Learning AMI (Ubuntu
@@ -69,7 +72,7 @@ available_node_types:
   cpu_worker:
     min_workers: 0
     max_workers: 4
-    resources: {CPU: 8}
+    resources: {CPU: 8, replay: 100}      # replay: run.shard_resource (shards, evaluator)
     node_config:
       InstanceType: m6i.2xlarge           # 8 vCPU, 32 GiB
       BlockDeviceMappings:

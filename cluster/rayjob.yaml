@@ -10,15 +10,18 @@
 # For another strategy, seed or budget edit metadata.name and the entrypoint. Resources are
 # sized for configs/paper.yaml's run section (checked by tests/test_cluster_files.py): the GPU
 # group holds the learner (run.learner_cpus CPUs + 1 GPU, custom resource `learner`), the CPU
-# group holds the env actors (1 CPU each) and the replay shards (0 CPUs, but real work).
+# group has room for the env actors (1 CPU each; SPREAD may put one on the GPU pod too) and
+# both groups define `replay`, which the replay shards and the evaluator (0 CPUs, but replay
+# memory and env steps) ask for under run.shard_resource=replay, so none lands on the head.
 apiVersion: ray.io/v1
 kind: RayJob
 metadata:
   name: mtd-ac-seed0
 spec:
   entrypoint: >-
-    python -m mtd.launch --strategy ac --config paper --set run.device=cuda --steps 200000 --seed 0
-    --logdir /mnt/runs/ac-seed0 --no-progress
+    python -m mtd.launch --strategy ac --config paper --set run.device=cuda
+    --set run.shard_resource=replay --steps 200000 --seed 0 --logdir /mnt/runs/ac-seed0
+    --no-progress
   # a stop through the dashboard (ray job stop) sends SIGTERM and SIGKILL 3 s later unless the
   # job's environment says otherwise: 300 s leave the learner its final checkpoint
   runtimeEnvYAML: |
@@ -34,7 +37,7 @@ spec:
       mode: token
     headGroupSpec:
       rayStartParams:
-        num-cpus: "0"                       # the driver only; no actors on the head
+        num-cpus: "0"                       # the driver; no `replay`: no shards either
         dashboard-host: "0.0.0.0"           # reached inside the cluster; token-protected
       template:
         spec:
@@ -59,7 +62,7 @@ spec:
         maxReplicas: 1
         rayStartParams:
           num-cpus: "4"
-          resources: '"{\"learner\": 1}"'
+          resources: '"{\"learner\": 1, \"replay\": 100}"'
         template:
           spec:
             containers:
@@ -82,6 +85,7 @@ spec:
         maxReplicas: 1
         rayStartParams:
           num-cpus: "4"
+          resources: '"{\"replay\": 100}"'   # run.shard_resource: shards, evaluator
         template:
           spec:
             containers:

@@ -136,6 +136,10 @@ class RunConfig:
     checkpoint_every: int = 1000  # full checkpoint every N updates (and at shutdown)
     log_every: int = 50  # TensorBoard scalars every N updates
     ratio_tolerance: float = 0.05  # rate limiter tolerance (fraction of the target ratio)
+    # a custom Ray resource the replay shards and the greedy evaluator (0-CPU actors that hold
+    # replay or step envs) ask for 0.01 of: one that only worker nodes define keeps them off a
+    # 0-CPU head (cluster/: `replay`); "" asks for none
+    shard_resource: str = ""
     eval_every: int = 0  # greedy evaluation episodes every N updates (0: none)
     eval_episodes: int = 1
     # greedy acting takes the actor's mode on a sampled latent (DreamerV2's evaluation,
@@ -548,6 +552,11 @@ def _check(cfg: Config) -> None:
     if cfg.run.learner_threads < 0:
         raise ConfigError(f"config key 'run.learner_threads' must be >= 0 (0: run.learner_cpus), "
                           f"got {cfg.run.learner_threads}")
+    name = cfg.run.shard_resource
+    if name and (not re.fullmatch(r"[A-Za-z_][\w.-]*", name)
+                 or name in ("CPU", "GPU", "memory", "object_store_memory")):
+        raise ConfigError(f"config key 'run.shard_resource' must be '' or the name of a custom "
+                          f"Ray resource (not CPU, GPU or memory), got {name!r}")
     if cfg.run.precision == "fp16" and cfg.run.device == "cpu":
         raise ConfigError("config key 'run.precision' is fp16, which needs CUDA, but 'run.device' "
                           "is cpu; use precision bf16, fp32 or auto on CPU")

@@ -296,7 +296,8 @@ def _flat_config(config) -> dict:
 # keys that change how a run executes, not what it learns: a resume with --set run.device=cpu
 # or other learner threads writes them into run.json, and that is no unlike run
 EXECUTION_KEYS = frozenset({"run.device", "run.learner_threads", "run.learner_cpus",
-                            "run.log_every", "run.checkpoint_every", "run.compile"})
+                            "run.log_every", "run.checkpoint_every", "run.compile",
+                            "run.shard_resource"})
 
 
 def _differing_keys(configs: Sequence[dict]) -> list[str]:

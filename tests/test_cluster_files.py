@@ -298,3 +298,34 @@ def test_gpu_runs_ask_for_a_gpu_before_a_gpu_node_is_up():
         for line in re.findall(r"python -m mtd\.(?:launch|sweep)(?:[^\n]*\\\n)*[^\n]*", command):
             assert "run.device=cuda" in line, line
     assert "run.device=cuda" in " ".join(entrypoint_args())
+
+
+def test_replay_shards_and_the_evaluator_stay_off_the_0_cpu_head():
+    """They ask for no CPU, so Ray placed them on any node: right after `ray up` the head is
+    the only one, and every shard of a 6-run sweep went there. On the clusters here the
+    workers define `replay`, the head does not, and every command asks for it."""
+    from mtd.runtime.driver import placement_options
+
+    assert placement_options(load_config("paper").run) == {}  # plain clusters, laptops
+    run = load_config("paper", ["run.shard_resource=replay"]).run
+    assert placement_options(run) == {"resources": {"replay": 0.01}}
+    from mtd.runtime.driver import placement_warnings
+
+    (warning,) = placement_warnings(run, {"CPU": 8.0})  # right after ray up: no worker yet
+    assert "no node defines the resource run.shard_resource names ('replay')" in warning
+    assert placement_warnings(run, {"CPU": 8.0, "replay": 100.0}) == []
+    cfg = load("ray-cluster.yaml")
+    types = cfg["available_node_types"]
+    assert "replay" not in types[cfg["head_node_type"]]["resources"]
+    workers = [t for name, t in types.items() if name != cfg["head_node_type"]]
+    assert workers and all(t["resources"].get("replay", 0) >= 1 for t in workers)
+    _, head, groups = rayjob_groups()
+    assert "replay" not in custom_resources(head)
+    assert all(custom_resources(g).get("replay", 0) >= 1 for g in groups)
+    assert "run.shard_resource=replay" in " ".join(entrypoint_args())
+    texts = [(CLUSTER / n).read_text() for n in ("README.md", "ray-cluster.yaml")]
+    lines = [line for text in texts for line in re.findall(
+        r"python -m mtd\.(?:launch|sweep)(?:[^\n]*\\\n)*[^\n]*", text) if "/mnt/runs" in line]
+    assert len(lines) >= 4
+    for line in lines:
+        assert "run.shard_resource=replay" in line, line

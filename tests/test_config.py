@@ -431,3 +431,11 @@ def test_numbers_an_int_or_float_key_cannot_hold_are_config_errors(override, mat
     """A float key given an int past float's range raised OverflowError (a traceback)."""
     with pytest.raises(ConfigError, match=match):
         load_config("test", [override])
+
+
+def test_shard_resource_names_a_custom_resource():
+    assert load_config("paper", ["run.shard_resource=replay"]).run.shard_resource == "replay"
+    assert load_config("paper").run.shard_resource == ""
+    for bad in ("CPU", "GPU", "memory", "two words", "-x"):  # CPU would ask for 0.01 CPU
+        with pytest.raises(ConfigError, match="'run.shard_resource' must be '' or the name of"):
+            load_config("paper", [f"run.shard_resource={bad}"])

@@ -151,6 +151,16 @@ def learner_options(run, resources: dict) -> dict:
     return opts
 
 
+def placement_options(run) -> dict:
+    """Ray options of the 0-CPU actors that do real work (the replay shards hold replay in
+    memory, the evaluator steps envs): 0.01 of the custom resource ``run.shard_resource``
+    names, so that they land only on nodes that define it. Without it (the default) Ray may
+    place them on any node, a 0-CPU head included: right after ``ray up`` the head is the
+    only node, and a sweep's shards all went there."""
+    name = run.shard_resource
+    return {"resources": {name: 0.01}} if name else {}
+
+
 def actor_name(run_dir: Path, role: str) -> str:
     """The name of a run's actor (``coordinator``, ``learner``, ``shard-i``, ``env-i``)."""
     return f"mtd:{Path(run_dir).resolve()}:{role}"
@@ -170,25 +180,37 @@ def cpu_shortfall(run, resources: dict) -> str | None:
             "run.num_env_actors or add nodes")
 
 
+def placement_warnings(run, resources: dict) -> list[str]:
+    """What the driver prints before it starts the actors on a cluster with ``resources``:
+    :func:`cpu_shortfall`, and a ``run.shard_resource`` that no node defines now."""
+    out = [w for w in (cpu_shortfall(run, resources),) if w]
+    if run.shard_resource and run.shard_resource not in resources:
+        out.append(f"warning: no node defines the resource run.shard_resource names "
+                   f"({run.shard_resource!r}) now: the replay shards and the evaluator wait "
+                   "until an autoscaler adds one, or never")
+    return out
+
+
 def start_actors(cfg: Config, spec: dict, strategy: str, run_dir: Path, seed: int,
                  budget: int, inserts: int = 0, updates: int = 0, segment: int = 0,
                  log=print) -> Run:
     cfg_dict = config_to_dict(cfg)
     r = cfg.run
-    short = cpu_shortfall(r, ray.cluster_resources())
-    if short:
-        log(short)
+    resources = ray.cluster_resources()
+    for warning in placement_warnings(r, resources):
+        log(warning)
     name = lambda role: {"name": actor_name(run_dir, role)}  # noqa: E731
     coordinator = ray.remote(num_cpus=0)(Coordinator).options(**name("coordinator")).remote(
         r.train_every, cfg.replay.prefill, budget, r.ratio_tolerance, inserts, updates)
     per_shard = max(1, cfg.replay.capacity // r.num_shards)
-    shard_cls = ray.remote(num_cpus=0, scheduling_strategy="SPREAD", **RESTART)(ShardActor)
+    shard_cls = ray.remote(num_cpus=0, scheduling_strategy="SPREAD", **RESTART,
+                           **placement_options(r))(ShardActor)
     shards = [shard_cls.options(**name(f"shard-{i}")).remote(
                   per_shard, str(run_dir / runlog.REPLAY_DIR / f"shard_{i}"), strategy,
                   seed, cfg.replay.prioritize_ends, index=i, segment=segment,
                   num_actions=spec["num_actions"])
               for i in range(r.num_shards)]
-    learner_opts = learner_options(r, ray.cluster_resources())
+    learner_opts = learner_options(r, resources)
     gpu = learner_opts["num_gpus"] > 0
     learner = ray.remote(**learner_opts)(Learner).options(**name("learner")).remote(
         cfg_dict, spec, str(run_dir), coordinator, shards, seed, "cuda" if gpu else "cpu",
@@ -199,7 +221,7 @@ def start_actors(cfg: Config, spec: dict, strategy: str, run_dir: Path, seed: in
                   for i in range(r.num_env_actors)]
     evaluator = None
     if r.eval_every > 0:
-        evaluator = ray.remote(num_cpus=0, **RESTART)(EvalActor).options(
+        evaluator = ray.remote(num_cpus=0, **RESTART, **placement_options(r))(EvalActor).options(
             **name("eval")).remote(cfg_dict, spec, coordinator, seed, updates)
     return Run(coordinator, shards, learner, env_actors, evaluator)
 

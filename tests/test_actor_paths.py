@@ -156,3 +156,38 @@ def test_a_stop_reaches_a_learner_whose_shards_are_all_empty(fake_ray):
     assert info["updates"] == 0 and coordinator.grants == 1
     assert saved == ["checkpoint", "publish"]  # the final checkpoint, as at any stop
     assert fake_ray == [0.1, 0.1, 0.1]
+
+
+def test_an_env_actor_takes_new_weights_only_once_they_are_on_its_node(fake_ray, monkeypatch):
+    """The design's "picked up without blocking stepping": the long poll was non-blocking,
+    but the actor then fetched the announced weights (56 MB at paper size) with a blocking
+    ray.get inside its stepping loop. Now it asks Ray to fetch them and steps on until they
+    are local."""
+    from mtd.loop import env_spec
+    from mtd.model import Agent
+
+    cfg = load_config("tiny")
+    spec = env_spec(cfg)
+    agent = Agent(cfg, spec["num_tasks"], spec["num_actions"], spec["image_shape"])
+    agent.updates = 5
+    weights = Ref(lambda: encode(agent.get_weights()))
+    arrived = []
+
+    class Coordinator:
+        def latest(self, version, timeout=None, have_epoch=None):
+            return [5, [weights], 1]
+
+    def wait(refs, num_returns=1, timeout=None, fetch_local=True):
+        ready = [r for r in refs if r is not weights or arrived]
+        return ready, [r for r in refs if r not in ready]
+
+    monkeypatch.setattr(actors.ray, "wait", wait)
+    actor = actors.EnvActor(0, config_to_dict(cfg), spec, Remote(Coordinator()), [None], seed=0)
+    actor._poll_weights()  # the long poll goes out
+    actor._poll_weights()  # answered: the weights are on their way
+    actor._poll_weights()
+    assert actor.policy is None and actor.version == 0
+    arrived.append(1)
+    actor._poll_weights()
+    assert actor.policy is not None and actor.version == 5 and actor.epoch == 1
+    assert actor.policy.version == 5

@@ -103,7 +103,9 @@ class EnvActor:
 
     Random actions until the learner publishes its first weights (prefill); afterwards the
     newest published weights, picked up between steps without blocking (the actor keeps one
-    ``latest`` long poll in flight and looks at it with a zero timeout). Where the run already
+    ``latest`` long poll in flight and looks at it with a zero timeout, then lets Ray fetch the
+    announced weights to its node, ``ray.wait(fetch_local=True)`` with a zero timeout, and
+    takes them once they are there). Where the run already
     has learned weights (a resumed run, or this actor restarted after the first update) it
     waits for them before its first step instead of acting at random. Finished episodes go to
     the shards round-robin (at most ``max_pending`` sends in flight: a slow shard slows the
@@ -134,6 +136,7 @@ class EnvActor:
         self.version = 0
         self.epoch = None  # the learner epoch of the weights held (None: none held)
         self._latest = None
+        self._incoming = None  # a latest() answer whose weights are still on their way
         self._retry_at = 0.0  # no weights query before this time (after lost weights)
         self._pending = collections.deque()
         self._next_shard = index % len(shards)
@@ -146,6 +149,13 @@ class EnvActor:
                 "episodes": self.episodes}
 
     def _poll_weights(self) -> None:
+        if self._incoming is not None:  # weights announced: taken once they are on this node
+            (ref,) = self._incoming[1]
+            ready, _ = ray.wait([ref], timeout=0, fetch_local=True)
+            if ready:
+                answer, self._incoming = self._incoming, None
+                self._take(answer)
+            return
         if self._latest is None:
             if time.monotonic() >= self._retry_at:
                 self._latest = self.coordinator.latest.remote(self.version,
@@ -155,7 +165,11 @@ class EnvActor:
         if not ready:
             return
         answer, self._latest = ray.get(self._latest), None
-        self._take(answer)
+        if answer is not None:
+            # the weights (56 MB at paper size) are fetched while the envs step on: a plain
+            # ray.get here held the stepping loop for the transfer from the learner's node
+            self._incoming = answer
+            self._poll_weights()
 
     def _take(self, answer) -> None:
         """Acts with the weights of a ``latest`` answer (None: nothing new)."""

@@ -9,10 +9,11 @@ new one, never a torn one; on failure the temporary file is removed and the erro
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_write_bytes", "fsync_dir", "make_dirs"]
+__all__ = ["atomic_write_bytes", "fsync_dir", "make_dirs", "remove_stale_temps"]
 
 
 def fsync_dir(directory: str | os.PathLike) -> None:
@@ -80,3 +81,25 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, mode: int = 0o64
         raise
     fsync_dir(path.parent)
     return path
+
+
+def remove_stale_temps(directory: str | os.PathLike, names) -> int:
+    """Deletes the temporary files that :func:`atomic_write_bytes` (default prefix) of
+    ``names`` left in ``directory`` when killed before its rename, ``.<name>.<mkstemp's
+    8 characters>.tmp``, regular files only; returns how many. Nothing else is touched: a
+    glob of ``.*.tmp`` took a user's ``.notes.tmp`` too, and a directory of that name
+    stopped the learner from starting."""
+    pattern = re.compile("|".join(rf"\.{re.escape(n)}\.[a-z0-9_]+\.tmp" for n in names))
+    removed = 0
+    try:
+        entries = list(os.scandir(directory))
+    except FileNotFoundError:
+        return 0
+    for entry in entries:
+        if pattern.fullmatch(entry.name) and entry.is_file(follow_symlinks=False):
+            try:
+                os.unlink(entry.path)
+                removed += 1
+            except FileNotFoundError:
+                pass
+    return removed

@@ -156,7 +156,8 @@ def train(cfg: Config, strategy, steps: int, seed: int = 0, agent=None,
             raise ValueError(f"agent was built for {have}, the config's env {cfg.env.kind!r} "
                              f"has {want}")
     agent = agent if agent is not None else _make_agent(cfg, spec, seed)
-    shard = ReplayShard(cfg.replay.capacity, seed=seed, num_actions=spec["num_actions"])
+    shard = ReplayShard(cfg.replay.capacity, seed=seed, num_actions=spec["num_actions"],
+                        num_tasks=spec["num_tasks"], image_shape=spec["image_shape"])
     envs = [make_env(cfg.env, seed=s) for s in train_env_seeds(seed, cfg.run.envs_per_actor)]
     collector = Collector(envs, seed=seed)
     result = TrainResult()

@@ -30,6 +30,7 @@ HARNESS = textwrap.dedent('''
     cfg = load_config("test")
     runlog.write_run_info(run_dir, runlog.make_run_info("cpa", 0, cfg, "test", 1000, TASKS))
     runlog.atomic_write_json(run_dir / "state.json", {"env_steps": 100, "updates": 3})
+    (run_dir / ".state.json.k2x_9qzr.tmp").write_text("a write killed before its rename")
     events, logs = [], []
 
     class Ref:
@@ -153,6 +154,8 @@ def test_a_sigterm_at_any_point_stops_the_run_with_a_summary(tmp_path, mode):
     a second one while the run winds down, ended the process (exit 143) with no summary."""
     out, summary = _drive(tmp_path, mode)
     assert summary is not None and summary["stopped_by_signal"] is True
+    # what a kill between an atomic write and its rename left is removed when the run starts
+    assert not (tmp_path / "run" / ".state.json.k2x_9qzr.tmp").exists()
     assert summary["finished"] is False and summary["error"] is None
     assert "error" not in out
     # the learner was told to stop (its final checkpoint) before anything was killed

@@ -468,8 +468,52 @@ def test_atomic_write_names_its_temp_file_for_the_stale_file_scan(tmp_path, monk
     atomic.atomic_write_bytes(tmp_path / "latest.ckpt", b"x")
     (tmp,) = seen
     assert tmp.parent == tmp_path and tmp.name.startswith(".latest.ckpt.")
-    assert tmp.match(".*.tmp")  # what Learner.__init__'s cleanup globs
     assert not list(tmp_path.glob(".*.tmp"))  # and none left after a write
+    # what remove_stale_temps (the learner's and the driver's cleanup) takes: that name only
+    (tmp_path / tmp.name).write_bytes(b"half")
+    (tmp_path / ".notes.tmp").write_text("keep")  # a glob of .*.tmp took these
+    (tmp_path / ".latest.ckpt.old.tmp.d").write_text("keep")
+    (tmp_path / ".learner.json.abcdefgh.tmp").mkdir()  # and a directory stopped the learner
+    assert atomic.remove_stale_temps(tmp_path, ("latest.ckpt", "learner.json")) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        ".latest.ckpt.old.tmp.d", ".learner.json.abcdefgh.tmp", ".notes.tmp", "latest.ckpt"]
+    assert atomic.remove_stale_temps(tmp_path / "missing", ("latest.ckpt",)) == 0
+
+
+def test_a_failed_stats_write_leaves_no_part_line_to_glue_the_next_to(tmp_path, monkeypatch):
+    """A line written in part before a full disk stayed: the next line of the same writer
+    was glued to it and read_stats refused the whole file (no resume, no report)."""
+    path = tmp_path / "stats.jsonl"
+    with runlog.StatsWriter(path) as w:
+        w.write({"length": 1, "reward": 0.0})
+        real = os.write
+        calls = []
+
+        def write(fd, data):
+            calls.append(1)
+            if len(calls) == 1:
+                return real(fd, bytes(data[:7]))  # a part, then the disk is full
+            raise OSError(28, "No space left on device")
+
+        monkeypatch.setattr(os, "write", write)
+        with pytest.raises(OSError, match="No space left"):
+            w.write({"length": 2, "reward": 0.0})
+        monkeypatch.setattr(os, "write", real)
+        w.write({"length": 3, "reward": 0.0})
+    assert [line["length"] for line in runlog.read_stats(path)] == [1, 3]
+
+
+def test_run_files_of_bad_utf8_or_huge_numbers_are_run_dir_errors(tmp_path):
+    """Bad UTF-8 in run.json raised UnicodeDecodeError naming no file, past every caller's
+    check; an integer beyond float's range in a stats line raised OverflowError through the
+    report and the resume."""
+    (tmp_path / "run.json").write_bytes(b'{"strategy": "\xff"}')
+    with pytest.raises(runlog.RunDirError, match="run.json: not valid JSON"):
+        runlog.read_run_info(tmp_path)
+    stats = tmp_path / "stats.jsonl"
+    stats.write_text(json.dumps({"length": 10**400, "reward": 0.0}) + "\n")
+    with pytest.raises(runlog.RunDirError, match="stats.jsonl:1:"):
+        runlog.read_stats(stats)
 
 
 def test_a_line_naming_an_unknown_task_is_named_by_file_and_line(tmp_path):

@@ -713,10 +713,77 @@ def test_deleting_an_episode_file_that_is_already_gone_is_silent(tmp_path):
 
 def test_a_directory_with_an_episode_files_name_is_ignored(tmp_path):
     """ST5: only *files* named like episodes are episodes; a directory of that name is left
-    alone: no warning, no skipped file, and ids do not continue after its number."""
+    alone: no warning, no skipped file; ids continue after its number (they used to start at
+    0, and once they reached 7 every insert failed on renaming over the directory)."""
     (tmp_path / storage.episode_path(tmp_path, 7).name).mkdir()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         shard = ReplayShard(100, directory=tmp_path)
-    assert shard.stats()["skipped_files"] == 0
-    assert shard.add(fixed_episode([0] * 4, [], 3)) == 0
+    assert shard.stats()["skipped_files"] == 0 and shard.num_episodes == 0
+    assert shard.add(fixed_episode([0] * 4, [], 3)) == 8
+
+
+def test_a_shard_told_its_k_keeps_its_episodes_beside_a_stray_file(tmp_path):
+    """Without the run's K and image shape the first readable file set them: one stray file of
+    another env with the lowest id made a reopened shard skip every good episode and refuse
+    every new one."""
+    good = episodes(3, seed=41, k=5, max_steps=30)
+    for i, rec in enumerate(good, start=1):
+        (tmp_path / f"{i:012d}.mtde").write_bytes(encode(rec))
+    (tmp_path / "000000000000.mtde").write_bytes(encode(episodes(1, seed=42, k=4)[0]))
+    shape = good[0]["image"].shape[1:]
+    with pytest.warns(RuntimeWarning, match="000000000000.mtde.*K=4 tasks but this shard "
+                                            "holds episodes with K=5"):
+        shard = ReplayShard(100_000, directory=tmp_path, num_tasks=5, image_shape=shape)
+    assert shard.episode_ids() == [1, 2, 3] and shard.num_tasks == 5
+    assert shard.add(episodes(1, seed=43, k=5)[0]) == 4
+    assert (tmp_path / "000000000000.mtde").exists()  # skipped, not deleted
+    with pytest.raises(RecordError, match="K=4 tasks but this shard holds episodes with K=5"):
+        ReplayShard(1000, num_tasks=5, image_shape=shape).add(episodes(1, seed=44, k=4)[0])
+    with pytest.raises(RecordError, match="images of shape"):
+        ReplayShard(1000, num_tasks=5, image_shape=(8, 8, 3)).add(good[0])
+    for bad in ({"num_tasks": 5}, {"num_tasks": 0, "image_shape": shape},
+                {"num_tasks": 5, "image_shape": (8, 8)}):
+        with pytest.raises(ValueError):
+            ReplayShard(1000, **bad)
+
+
+def test_an_entry_with_an_episode_name_that_is_no_file_is_not_written_over(tmp_path):
+    """A directory named 000000000001.mtde was not counted: the next id was its name, the
+    rename failed, and every later insert failed on the same id."""
+    shard = ReplayShard(100_000, directory=tmp_path)
+    shard.add(episodes(1, seed=45)[0])
+    (tmp_path / "000000000001.mtde").mkdir()
+    reopened = ReplayShard(100_000, directory=tmp_path)
+    assert reopened.add(episodes(1, seed=46)[0]) == 2
+    assert reopened.episode_ids() == [0, 2] and (tmp_path / "000000000001.mtde").is_dir()
+
+
+def test_only_the_writers_own_temp_names_are_removed(tmp_path):
+    """Any .tmp-*.part file was deleted, a user's .tmp-notes.part among them."""
+    _write_three(tmp_path)
+    (tmp_path / ".tmp-notes.part").write_text("keep me")
+    (tmp_path / ".tmp-000000000003-k2x_9qzr.part").write_bytes(b"half an episode")
+    (tmp_path / ".tmp-000000000004-abcdefgh.part").mkdir()  # not a file: left alone
+    ReplayShard(100_000, directory=tmp_path)
+    left = sorted(os.listdir(tmp_path))
+    assert ".tmp-notes.part" in left and ".tmp-000000000004-abcdefgh.part" in left
+    assert ".tmp-000000000003-k2x_9qzr.part" not in left
+
+
+def test_evicting_an_episode_keeps_a_newer_ones_key(tmp_path):
+    """Two stored episodes with one key (a delete that failed once): evicting the older one
+    dropped the key the newer one still has, and a retried send was stored twice."""
+    recs = episodes(3, seed=47, max_steps=20)
+    for rec in recs[:2]:
+        rec["episode_key"] = np.asarray(7, np.int64)
+    for i, rec in enumerate(recs):
+        (tmp_path / f"{i:012d}.mtde").write_bytes(encode(rec))
+    T = [int(r["is_first"].size) - 1 for r in recs]
+    new = episodes(1, seed=48, max_steps=20)[0]
+    t_new = int(new["is_first"].size) - 1
+    shard = ReplayShard(max(sum(T), sum(T) + t_new - T[0]), directory=tmp_path)
+    assert shard.episode_ids() == [0, 1, 2]
+    shard.add(new)  # evicts episode 0 alone
+    assert shard.episode_ids() == [1, 2, 3]
+    assert shard.add(recs[1]) == 1  # the retried send is the stored one

@@ -35,6 +35,7 @@ The shard is not thread-safe (a Ray actor runs one method at a time).
 
 from __future__ import annotations
 
+import operator
 import warnings
 from pathlib import Path
 from typing import Mapping
@@ -97,10 +98,16 @@ class ReplayShard:
             give the same samples.
         num_actions: if given, an episode with an action outside ``[0, num_actions)`` is
             refused (a reloaded file skipped): the learner refuses every batch holding one.
+        num_tasks, image_shape: if given, the K and image shape of the run's env: episodes
+            of others are refused and reloaded files of others skipped. Without them the
+            first episode stored or reloaded sets them, so one stray file of another env
+            with the lowest id made a reopened shard skip every good file and refuse every
+            new episode.
     """
 
     def __init__(self, capacity_steps: int, directory: str | Path | None = None, seed: int = 0,
-                 num_actions: int | None = None):
+                 num_actions: int | None = None, num_tasks: int | None = None,
+                 image_shape=None):
         if isinstance(capacity_steps, bool) or not isinstance(capacity_steps, (int, np.integer)) \
                 or capacity_steps < 1:
             raise ValueError(f"capacity_steps must be a positive integer, got {capacity_steps!r}")
@@ -108,16 +115,28 @@ class ReplayShard:
                 num_actions, (int, np.integer)) or num_actions < 1):
             raise ValueError(f"num_actions must be a positive integer or None, got "
                              f"{num_actions!r}")
+        if num_tasks is not None and (isinstance(num_tasks, bool) or not isinstance(
+                num_tasks, (int, np.integer)) or num_tasks < 1):
+            raise ValueError(f"num_tasks must be a positive integer or None, got {num_tasks!r}")
+        if image_shape is not None:
+            try:
+                image_shape = tuple(operator.index(n) for n in image_shape)
+            except TypeError:
+                image_shape = ()
+            if len(image_shape) != 3 or min(image_shape) < 1:
+                raise ValueError("image_shape must be (H, W, C) of positive integers or None")
+        if (num_tasks is None) != (image_shape is None):
+            raise ValueError("give num_tasks and image_shape together, or neither")
         self.capacity_steps = int(capacity_steps)
         self.num_actions = None if num_actions is None else int(num_actions)
         self.directory = None if directory is None else Path(directory)
         self._rng = np.random.default_rng(seed)
-        self._k: int | None = None
-        self._image_shape: tuple[int, ...] | None = None
+        self._k: int | None = None if num_tasks is None else int(num_tasks)
+        self._image_shape: tuple[int, ...] | None = image_shape
         self._eps: list[_Episode | None] = []
         self._lo = 0  # episodes before _lo are evicted (None) until the next compaction
         self._lens = np.zeros(0, np.int64)
-        self._a = self._c = np.zeros((0, 0), np.int64)
+        self._a = self._c = np.zeros((0, self._k or 0), np.int64)
         self._num_steps = 0
         self._nbytes = 0
         self._next_id = 0
@@ -270,8 +289,8 @@ class ReplayShard:
         self._lo += 1
         self._generation += 1
         self._lifetime["evicted"] += 1
-        if ep.key is not None:
-            self._keys.pop(ep.key, None)
+        if ep.key is not None and self._keys.get(ep.key) == ep.id:  # not a newer one's
+            self._keys.pop(ep.key)
         if ep.path is not None:
             storage.delete_episode(ep.path)
         if self._lo > 64 and self._lo * 2 > len(self._eps):
@@ -296,7 +315,8 @@ class ReplayShard:
     # -- persistence ----------------------------------------------------------------------
 
     def _load(self) -> None:
-        files = storage.scan(self.directory)
+        taken: list[int] = []
+        files = storage.scan(self.directory, taken)
         for eid, path in files:
             try:
                 record = storage.read_episode(path)
@@ -308,8 +328,8 @@ class ReplayShard:
                 continue
             arrays = {key: _kept(record[key]) for key in REQUIRED}
             self._insert(eid, arrays, _version(record), path, _key(record))
-        if files:
-            self._next_id = files[-1][0] + 1
+        if files or taken:
+            self._next_id = max([eid for eid, _ in files] + taken) + 1
 
     # -- sampling -------------------------------------------------------------------------
 

@@ -25,6 +25,9 @@ SUFFIX = ".mtde"
 _TMP_PREFIX = ".tmp-"
 _TMP_SUFFIX = ".part"
 _NAME = re.compile(r"^(\d{12,})\.mtde$")
+# what write_encoded's mkstemp makes: .tmp-<id>-<mkstemp's random characters>.part (a looser
+# .tmp-*.part match deleted any such file, e.g. a user's .tmp-notes.part)
+_TMP_NAME = re.compile(r"^\.tmp-\d{12,}-[a-z0-9_]+\.part$")
 
 
 def episode_path(directory: Path, episode_id: int) -> Path:
@@ -32,18 +35,20 @@ def episode_path(directory: Path, episode_id: int) -> Path:
     return Path(directory) / f"{episode_id:012d}{SUFFIX}"
 
 
-def scan(directory: Path) -> list[tuple[int, Path]]:
+def scan(directory: Path, taken: list[int] | None = None) -> list[tuple[int, Path]]:
     """The episode files of ``directory`` as ``(id, path)`` sorted by id.
 
     Creates the directory if needed and deletes stray temporary files of killed writers.
-    Files with other names are left alone and ignored.
+    Files with other names are left alone and ignored. Entries with an episode's name that
+    are not files (a directory ``000000000001.mtde``) are appended to ``taken`` when given:
+    their ids must not be written to (every later insert failed on that rename).
     """
     directory = Path(directory)
     make_dirs(directory)
     found = []
     for entry in os.scandir(directory):
         name = entry.name
-        if name.startswith(_TMP_PREFIX) and name.endswith(_TMP_SUFFIX):
+        if _TMP_NAME.match(name) and entry.is_file(follow_symlinks=False):
             try:
                 os.unlink(entry.path)
             except OSError as exc:  # e.g. removed concurrently: nothing to clean
@@ -53,6 +58,8 @@ def scan(directory: Path) -> list[tuple[int, Path]]:
         match = _NAME.match(name)
         if match and entry.is_file():
             found.append((int(match.group(1)), Path(entry.path)))
+        elif match and taken is not None:
+            taken.append(int(match.group(1)))
     found.sort()
     return found
 

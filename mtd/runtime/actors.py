@@ -24,7 +24,7 @@ import numpy as np
 import ray
 
 from mtd import runlog
-from mtd.atomic import make_dirs
+from mtd.atomic import make_dirs, remove_stale_temps
 from mtd.config import config_from_dict, learner_threads
 from mtd.envs import make_env
 from mtd.loop import Collector
@@ -328,11 +328,13 @@ class ShardActor:
 
     def __init__(self, capacity: int, directory: str, strategy: str, seed: int,
                  prioritize_ends: bool = False, index: int = 0, segment: int = 0,
-                 num_actions: int | None = None):
+                 num_actions: int | None = None, num_tasks: int | None = None,
+                 image_shape=None):
         self.strategy = parse_strategy(strategy)
         self.prioritize_ends = bool(prioritize_ends)
         self.shard = ReplayShard(capacity, directory=directory, seed=stream_seed(
-            SHARD_STREAM, seed, index, segment, _restart_nonce()), num_actions=num_actions)
+            SHARD_STREAM, seed, index, segment, _restart_nonce()), num_actions=num_actions,
+            num_tasks=num_tasks, image_shape=image_shape)
 
     def add(self, data: bytes) -> int:
         """Stores one episode sent as ``mtd.records.encode(record)``; returns its id."""
@@ -395,8 +397,7 @@ class Learner:
         self.run_dir = Path(run_dir)
         self.ckpt_dir = self.run_dir / runlog.CHECKPOINT_DIR
         make_dirs(self.ckpt_dir)
-        for stale in self.ckpt_dir.glob(".*.tmp"):  # a save killed before its rename
-            stale.unlink(missing_ok=True)
+        remove_stale_temps(self.ckpt_dir, (CHECKPOINT, LEARNER_STATE))  # saves killed mid-way
         self.coordinator, self.shards = coordinator, shards
         self.rng = np.random.default_rng(stream_seed(LEARNER_STREAM, seed, 0, segment,
                                                      _restart_nonce()))

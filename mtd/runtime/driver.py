@@ -29,7 +29,7 @@ import numpy as np
 import ray
 
 from mtd import runlog
-from mtd.atomic import make_dirs
+from mtd.atomic import make_dirs, remove_stale_temps
 from mtd.config import Config, config_to_dict
 from mtd.runtime.actors import EnvActor, EvalActor, Learner, ShardActor, policy_lags
 from mtd.runtime.coordinator import Coordinator
@@ -208,7 +208,8 @@ def start_actors(cfg: Config, spec: dict, strategy: str, run_dir: Path, seed: in
     shards = [shard_cls.options(**name(f"shard-{i}")).remote(
                   per_shard, str(run_dir / runlog.REPLAY_DIR / f"shard_{i}"), strategy,
                   seed, cfg.replay.prioritize_ends, index=i, segment=segment,
-                  num_actions=spec["num_actions"])
+                  num_actions=spec["num_actions"], num_tasks=spec["num_tasks"],
+                  image_shape=spec["image_shape"])
               for i in range(r.num_shards)]
     learner_opts = learner_options(r, resources)
     gpu = learner_opts["num_gpus"] > 0
@@ -286,6 +287,9 @@ def _run_training(cfg, config_name, strategy, steps, seed, run_dir, spec, resume
     except runlog.RunDirError as exc:
         raise RunError(f"cannot continue the run: {exc}") from None
     eval_seen = len(eval_tracker)
+    # what atomic writes of the run's files left when a kill fell between write and rename
+    # (state.json is written every poll): removed, nothing else
+    remove_stale_temps(run_dir, (STATE, runlog.SUMMARY, runlog.RUN_INFO))
     if resume:
         state = read_state(run_dir)
         updates = (_learner_updates(run_dir) if checkpoint_updates is None

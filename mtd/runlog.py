@@ -157,8 +157,16 @@ class StatsWriter:
             raise ValueError(f"StatsWriter for {self.path} is closed")
         data = (json.dumps(dict(line), default=_json_default, allow_nan=False) + "\n").encode()
         view = memoryview(data)
-        while view:
-            view = view[os.write(self._fd, view):]
+        start = os.lseek(self._fd, 0, os.SEEK_END)
+        try:
+            while view:
+                view = view[os.write(self._fd, view):]
+        except BaseException:  # a part written before a full disk: the next line would
+            try:               # have been glued to it, and read_stats refused the file
+                os.ftruncate(self._fd, start)
+            except OSError:
+                pass
+            raise
         if self._fsync:
             os.fsync(self._fd)
         self.lines += 1
@@ -245,7 +253,10 @@ def _line_problem(line: Mapping[str, Any]) -> str:
     def number(value, integral):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             return False
-        return math.isfinite(value) and (not integral or float(value).is_integer())
+        try:  # an int past float's range raised OverflowError through report and resume
+            return math.isfinite(value) and (not integral or float(value).is_integer())
+        except OverflowError:
+            return False
 
     for key, integral, required in (("length", True, True), ("reward", False, True),
                                     ("env_step", True, False)):
@@ -405,11 +416,11 @@ def _finite(obj):
 
 def _read_json(path: Path) -> dict | None:
     try:
-        text = path.read_text()
+        data = path.read_bytes()
     except FileNotFoundError:
         return None
-    try:
-        obj = json.loads(text)
+    try:  # (bad UTF-8 raised UnicodeDecodeError naming no file, past every caller's check)
+        obj = json.loads(data.decode("utf-8"))
     except ValueError as exc:
         raise RunDirError(f"{path}: not valid JSON ({exc})") from None
     if not isinstance(obj, dict):

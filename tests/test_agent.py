@@ -494,6 +494,44 @@ def test_checkpoint_restores_global_rng_states(tmp_path):
     assert torch.equal(torch.rand(3), t) and np.array_equal(np.random.rand(3), n)
 
 
+def test_a_bad_loss_scaler_is_refused_before_the_agent_changes(tmp_path):
+    """fp16 checkpoints (CUDA): the scaler check took any numbers, so an inf growth interval
+    or an empty state raised inside GradScaler.load_state_dict after every parameter had been
+    overwritten; check_file (the resume check) never looked at the scalers at all."""
+    from mtd import records
+    from mtd.model.checkpoint import check_file
+
+    def with_scalers(agent):  # as an fp16 agent has them (CPU scalers: no CUDA needed)
+        agent.scalers = {k: torch.amp.GradScaler("cpu") for k in ("model", "actor", "critic")}
+        return agent
+
+    a = with_scalers(_agent())
+    path = tmp_path / "a.mtd"
+    a.save(path)
+    cases = {"inf-interval": lambda s: s["model"].__setitem__("growth_interval", float("inf")),
+             "empty": lambda s: s["actor"].clear(),
+             "nan-scale": lambda s: s["critic"].__setitem__("scale", float("nan")),
+             "half-tracker": lambda s: s["model"].__setitem__("_growth_tracker", 0.5),
+             "missing": lambda s: s.pop("model")}
+    target = with_scalers(_agent(seed=4))
+    before = _params_of(target)
+    for name, change in cases.items():
+        data = records.decode(path.read_bytes())
+        data = {**data, "scaler": {k: dict(v) for k, v in data["scaler"].items()}}
+        change(data["scaler"])
+        bad = tmp_path / f"{name}.mtd"
+        bad.write_bytes(records.encode(data))
+        with pytest.raises(ValueError, match="loss scaler 'model'|loss scaler 'actor'|loss "
+                                             "scaler 'critic'"):
+            target.load(bad)
+        if name != "missing":  # (an fp32 agent has no scalers to miss)
+            with pytest.raises(ValueError, match="is not a GradScaler state"):
+                check_file(bad, _cfg().model, K, A, IMG)
+        assert all(torch.equal(before[k], v) for k, v in _params_of(target).items()), name
+    target.load(path)
+    assert target.scalers["model"].state_dict() == a.scalers["model"].state_dict()
+
+
 def test_checkpoint_errors_name_the_path(tmp_path):
     a = _agent()
     missing = tmp_path / "nope.mtd"

@@ -20,6 +20,7 @@ torn file. The optimiser hyper-parameters come from the config of the loading ag
 from __future__ import annotations
 
 import dataclasses
+import math
 import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -215,10 +216,31 @@ def _check(path: Path, data: Any, meta: dict, layout, scalers=()) -> None:
           and n["has_gauss"] in (0, 1) and isinstance(n["cached"], (int, float)))
     if not ok:
         raise ValueError(f"{where}: its NumPy random state is not an MT19937 state")
-    if scalers and "scaler" in data:
-        for key in scalers:
-            if not all(isinstance(v, (int, float)) for v in data["scaler"][key].values()):
-                raise ValueError(f"{where}: loss scaler {key!r} holds non-numbers")
+    stored = data.get("scaler", {})
+    for key in scalers:  # load() fills these; a missing or bad one failed after the copies
+        if key not in stored:
+            raise ValueError(f"{where}: it has no loss scaler {key!r} (an fp16 agent has one)")
+    for key, state in stored.items():  # every one, also in check_file (no agent there)
+        _check_scaler(where, key, state)
+
+
+_SCALER_KEYS = ("scale", "growth_factor", "backoff_factor", "growth_interval",
+                "_growth_tracker")
+
+
+def _check_scaler(where: str, key: str, state) -> None:
+    """A GradScaler state: its five keys, finite numbers, the scale and factors positive, the
+    interval and tracker whole counts (an inf interval or an empty state raised inside
+    ``load_state_dict`` after every parameter had been overwritten)."""
+    ok = isinstance(state, dict) and sorted(state) == sorted(_SCALER_KEYS) and all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        for v in state.values())
+    ok = ok and state["scale"] > 0 and state["growth_factor"] > 0 and state["backoff_factor"] > 0
+    ok = ok and all(float(state[k]).is_integer() and state[k] >= 0 for k in _SCALER_INTS)
+    if not ok:
+        raise ValueError(f"{where}: loss scaler {key!r} is not a GradScaler state ({state!r}): "
+                         f"it needs {', '.join(_SCALER_KEYS)} as finite numbers, the last two "
+                         "whole counts")
 
 
 _ADAM_STATE = ("step", "exp_avg", "exp_avg_sq")

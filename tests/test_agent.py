@@ -530,6 +530,10 @@ def test_a_bad_loss_scaler_is_refused_before_the_agent_changes(tmp_path):
         assert all(torch.equal(before[k], v) for k, v in _params_of(target).items()), name
     target.load(path)
     assert target.scalers["model"].state_dict() == a.scalers["model"].state_dict()
+    plain = tmp_path / "plain.mtd"  # an fp32 / bf16 run's checkpoint, resumed as fp16:
+    _agent(seed=6).save(plain)      # it has no scalers, and the agent keeps fresh ones
+    target.load(plain)
+    assert target.scalers["actor"].state_dict() == torch.amp.GradScaler("cpu").state_dict()
 
 
 def test_checkpoint_errors_name_the_path(tmp_path):
@@ -911,8 +915,8 @@ def _changed(**arrays):
     (lambda: _changed(reward=lambda r: r + np.inf), "'reward' holds non-finite values"),
     # a cont of 5 gave a negative Bernoulli log-loss, a mask of -1 zero task losses, a mask
     # of 0.5 started imagination as 1 did
-    (lambda: _changed(cont=lambda c: c * 5), "'cont' must be 0 or 1 at every step, got "
-                                             "values 0 to 5"),
+    (lambda: _changed(cont=lambda c: c * 5), "'cont' must be 0 or 1 at every step, got 5 "
+                                             "at window 0, step 0"),
     (lambda: _changed(mask=lambda m: m - 1), "'mask' must be 0 or 1"),
     (lambda: _changed(mask=lambda m: m * 0.5), "'mask' must be 0 or 1"),
     (lambda: _changed(valid=lambda v: v * 0.5), "'valid' must be 0 or 1"),

@@ -160,9 +160,11 @@ def batch_to_tensors(batch: Mapping[str, np.ndarray], device: torch.device,
         raise ValueError(f"batch 'action' must lie in [0, {num_actions or 'A'}), got values "
                          f"{action.min()} to {action.max()}")
     for key in ("cont", "mask", "valid"):  # design section 6: a step is masked or not
-        if not np.isin(out[key], (0.0, 1.0)).all():
-            raise ValueError(f"batch {key!r} must be 0 or 1 at every step, got values "
-                             f"{out[key].min():g} to {out[key].max():g}")
+        bad = ~np.isin(out[key], (0.0, 1.0))
+        if bad.any():
+            b, t = np.argwhere(bad)[0]
+            raise ValueError(f"batch {key!r} must be 0 or 1 at every step, got "
+                             f"{out[key][b, t]:g} at window {b}, step {t}")
     t = out["task"]
     if t.size and not (np.isin(t, (0.0, 1.0)).all() and (t.sum(-1) == 1.0).all()):
         raise ValueError("batch 'task' must be a one-hot label at every step")

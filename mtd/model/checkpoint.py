@@ -217,8 +217,8 @@ def _check(path: Path, data: Any, meta: dict, layout, scalers=()) -> None:
     if not ok:
         raise ValueError(f"{where}: its NumPy random state is not an MT19937 state")
     stored = data.get("scaler", {})
-    for key in scalers:  # load() fills these; a missing or bad one failed after the copies
-        if key not in stored:
+    for key in scalers if stored else ():  # none stored (an fp32 / bf16 run resumed as fp16):
+        if key not in stored:  # fresh scalers; some stored: load() fills every one
             raise ValueError(f"{where}: it has no loss scaler {key!r} (an fp16 agent has one)")
     for key, state in stored.items():  # every one, also in check_file (no agent there)
         _check_scaler(where, key, state)

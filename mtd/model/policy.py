@@ -99,8 +99,8 @@ def check_obs(obs: Mapping[str, np.ndarray], state: dict | None,
         raise ValueError("policy obs 'task' must be one-hot in every row (one 1, the rest 0)")
     if first.shape != (B,) or first.dtype.kind not in "biu" or not (
             first.dtype == np.bool_ or ((first == 0) | (first == 1)).all()):
-        raise ValueError(f"policy obs 'is_first' must be ({B},) bool (or 0 / 1), got shape "
-                         f"{first.shape} {first.dtype}")
+        raise ValueError(f"policy obs 'is_first' must be ({B},) bool (or integers 0 / 1), got "
+                         f"shape {first.shape} {first.dtype}")
     if state is not None:
         for key in ("deter", "stoch", "action"):
             if key not in state:

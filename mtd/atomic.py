@@ -89,7 +89,7 @@ def remove_stale_temps(directory: str | os.PathLike, names) -> int:
     8 characters>.tmp``, regular files only; returns how many. Nothing else is touched: a
     glob of ``.*.tmp`` took a user's ``.notes.tmp`` too, and a directory of that name
     stopped the learner from starting."""
-    pattern = re.compile("|".join(rf"\.{re.escape(n)}\.[a-z0-9_]+\.tmp" for n in names))
+    pattern = re.compile("|".join(rf"\.{re.escape(n)}\.[a-z0-9_]{{8}}\.tmp" for n in names))
     removed = 0
     try:
         entries = list(os.scandir(directory))

@@ -288,8 +288,10 @@ def _connect(address: str | None, cfg) -> bool:
                              "run.device=cuda for a cluster that starts GPU nodes on demand")
         return False
     need = cfg.run.num_env_actors + cfg.run.learner_cpus  # (CUDA: _check_embedded_device)
+    # one node: a run.shard_resource it lacked would have left the shards unplaced for ever
+    resources = {cfg.run.shard_resource: 100.0} if cfg.run.shard_resource else None
     ray.init(address="local", num_cpus=max(need, os.cpu_count() or 1), include_dashboard=False,
-             log_to_driver=False)
+             log_to_driver=False, resources=resources)
     return True
 
 

@@ -126,7 +126,7 @@ def plan(strategies: Sequence[str], seeds: Sequence[int], logdir: Path) -> list[
 def _differences(info: Mapping, spec: RunSpec, steps: int, config_name: str,
                  config: Mapping) -> list[str]:
     diffs = []
-    from mtd.report import canonical_strategy
+    from mtd.report import EXECUTION_KEYS, canonical_strategy
 
     if canonical_strategy(str(info["strategy"])) != spec.strategy:
         diffs.append(f"strategy {info['strategy']} (asked {spec.strategy})")
@@ -141,6 +141,8 @@ def _differences(info: Mapping, spec: RunSpec, steps: int, config_name: str,
     for section, values in config.items():
         have = (info.get("config") or {}).get(section) or {}
         for key, value in values.items():
+            if f"{section}.{key}" in EXECUTION_KEYS:  # how it runs (a resume takes --set)
+                continue
             if key in have and _plain(have[key]) != _plain(value):
                 diffs.append(f"{section}.{key}={have[key]!r} (asked {value!r})")
     return diffs
@@ -215,12 +217,15 @@ def launch_command(spec: RunSpec, launch: Sequence[str], steps: int, config: str
                    address: str | None, overrides: Sequence[str]) -> list[str]:
     cmd = list(launch)
     if spec.state == "resume":
+        # the overrides go along: the stored run has the same values (run_state refuses
+        # others) but for the execution keys (run.shard_resource, run.device, ...), which a
+        # resume takes from them
         cmd += ["--resume", str(spec.path)]
     else:
         cmd += ["--strategy", spec.strategy, "--seed", str(spec.seed), "--steps", str(steps),
                 "--config", config, "--logdir", str(spec.path)]
-        for item in overrides:
-            cmd += ["--set", item]
+    for item in overrides:
+        cmd += ["--set", item]
     if address:
         cmd += ["--address", address]
     return cmd

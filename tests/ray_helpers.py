@@ -72,9 +72,11 @@ def temp_ray_dir():
 
 
 @contextlib.contextmanager
-def local_cluster(workers: int = 2, cpus_per_worker: int = 2, head_cpus: int = 0):
+def local_cluster(workers: int = 2, cpus_per_worker: int = 2, head_cpus: int = 0,
+                  worker_resources: dict | None = None):
     """A head and ``workers`` worker nodes on this machine (``ray.cluster_utils.Cluster``),
-    with this process connected as the driver."""
+    with this process connected as the driver; ``worker_resources``: custom resources of
+    every worker (none on the head)."""
     from ray.cluster_utils import Cluster
 
     cluster = None
@@ -83,7 +85,8 @@ def local_cluster(workers: int = 2, cpus_per_worker: int = 2, head_cpus: int = 0
         try:
             cluster = Cluster(initialize_head=True, head_node_args={
                 "num_cpus": head_cpus, "include_dashboard": False, "temp_dir": tmp})
-            nodes = [cluster.add_node(num_cpus=cpus_per_worker) for _ in range(workers)]
+            nodes = [cluster.add_node(num_cpus=cpus_per_worker, resources=worker_resources)
+                     for _ in range(workers)]
             ray.init(address=cluster.address, log_to_driver=False)
             cluster.wait_for_nodes()
             yield cluster, [n.node_id for n in nodes]

@@ -472,11 +472,13 @@ def test_atomic_write_names_its_temp_file_for_the_stale_file_scan(tmp_path, monk
     # what remove_stale_temps (the learner's and the driver's cleanup) takes: that name only
     (tmp_path / tmp.name).write_bytes(b"half")
     (tmp_path / ".notes.tmp").write_text("keep")  # a glob of .*.tmp took these
+    (tmp_path / ".latest.ckpt.backup.tmp").write_text("keep")  # not mkstemp's 8 characters
     (tmp_path / ".latest.ckpt.old.tmp.d").write_text("keep")
     (tmp_path / ".learner.json.abcdefgh.tmp").mkdir()  # and a directory stopped the learner
     assert atomic.remove_stale_temps(tmp_path, ("latest.ckpt", "learner.json")) == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == [
-        ".latest.ckpt.old.tmp.d", ".learner.json.abcdefgh.tmp", ".notes.tmp", "latest.ckpt"]
+        ".latest.ckpt.backup.tmp", ".latest.ckpt.old.tmp.d", ".learner.json.abcdefgh.tmp",
+        ".notes.tmp", "latest.ckpt"]
     assert atomic.remove_stale_temps(tmp_path / "missing", ("latest.ckpt",)) == 0
 
 

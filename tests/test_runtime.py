@@ -336,8 +336,11 @@ def _resume_after_sigterm(tmp_path, ray_tmp):
     run_dir = tmp_path / "run"
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
     env["RAY_TMPDIR"] = ray_tmp
+    # run.shard_resource: the embedded Ray defines it (it left the shards unplaced for ever),
+    # for the first start and the resume, which takes it from run.json
     cmd = [sys.executable, "-m", "mtd.launch", "--strategy", "cpa", "--config", "test",
-           "--steps", "3000", "--logdir", str(run_dir), "--no-progress"]
+           "--steps", "3000", "--logdir", str(run_dir), "--no-progress",
+           "--set", "run.shard_resource=replay"]
     proc = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     try:
@@ -363,7 +366,7 @@ def _resume_after_sigterm(tmp_path, ray_tmp):
     assert episodes_on_disk > 0
     cfg = load_config("test")
     bigger = 2 * cfg.replay.capacity
-    stale = run_dir / "checkpoints" / ".latest.ckpt.k1ll3d.tmp"  # a save killed mid-write
+    stale = run_dir / "checkpoints" / ".latest.ckpt.k1ll3d_x.tmp"  # a save killed mid-write
     stale.write_bytes(b"x" * 1000)
     # --steps on a resume must pass the steps taken (refused before Ray starts), and a larger
     # budget extends the run: it goes on to 1200 steps more, and run.json records it
@@ -405,14 +408,18 @@ def _resume_after_sigterm(tmp_path, ray_tmp):
 
 @pytest.fixture(scope="module")
 def cluster():
-    with local_cluster(workers=2, cpus_per_worker=2, head_cpus=0) as (c, worker_ids):
+    # the workers define `replay`, as cluster/'s do: run.shard_resource=replay keeps the
+    # 0-CPU shards and evaluator off the 0-CPU head
+    with local_cluster(workers=2, cpus_per_worker=2, head_cpus=0,
+                       worker_resources={"replay": 100}) as (c, worker_ids):
         yield c, worker_ids
 
 
 def test_cluster_run(cluster, tmp_path):
     _, workers = cluster
     # the first greedy round at update 40 of 150: it must end before the run does
-    cfg = tiny_cfg("run.eval_every=40", "run.eval_episodes=2", "run.learner_threads=2")
+    cfg = tiny_cfg("run.eval_every=40", "run.eval_episodes=2", "run.learner_threads=2",
+                   "run.shard_resource=replay")
     steps = 2000
     summary = run_training(cfg, "test", "cpa", steps, 0, tmp_path / "run", env_spec(cfg),
                            progress=False, log=lambda *a: None)
@@ -425,6 +432,7 @@ def test_cluster_run(cluster, tmp_path):
     # also after its numba kernels have started numba's thread pool
     assert summary["learner_threads"] == 2 and cfg.run.learner_cpus == 1
     assert sorted(summary["env_actor_nodes"]) == sorted(workers)  # one env actor per worker
+    assert summary["shard_nodes"] and set(summary["shard_nodes"]) <= set(workers)  # not the head
     assert all(n > 0 for n in summary["replay_episodes_per_shard"])  # every shard got data
     assert all(v > 0 for v in summary["policy_versions"])  # actors ran the learner's policy
     # scored up to the budget, as the report and the sweep score (Crafter's cut); the grants

@@ -205,6 +205,15 @@ def test_a_directory_holding_another_run_stops_the_sweep_before_it_starts(tmp_pa
                         log=quiet)
     info["config"]["run"]["train_every"] = load_config("test").run.train_every
     runlog.write_run_info(logdir / "cpa-seed0", info)
+    # how a run executes is not another run: a sweep started without run.shard_resource goes
+    # on with it (it said "holds a different run"), and the resume is given it
+    spec = sweep.RunSpec("cpa", 0, logdir / "cpa-seed0", "resume")
+    cmd = sweep.launch_command(spec, ["launch"], 1000, "test", None,
+                               ["run.shard_resource=replay", "run.device=cpu"])
+    assert cmd == ["launch", "--resume", str(logdir / "cpa-seed0"), "--set",
+                   "run.shard_resource=replay", "--set", "run.device=cpu"]
+    assert sweep._differences(info, spec, 1000, "test", {
+        "run": {"shard_resource": "replay", "device": "cpu", "learner_threads": 3}}) == []
     # the config by name: its preset file is the same config, another preset is not
     from mtd.config import CONFIG_DIR
 

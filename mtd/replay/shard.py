@@ -162,12 +162,14 @@ class ReplayShard:
 
     @property
     def num_tasks(self) -> int | None:
-        """K of the stored episodes (None until the first episode)."""
+        """K of the shard's episodes: the constructor's ``num_tasks``, else the first
+        episode's (None until then)."""
         return self._k
 
     @property
     def image_shape(self) -> tuple[int, ...] | None:
-        """(H, W, 3) of the stored images (None until the first episode)."""
+        """(H, W, 3) of the shard's images: the constructor's ``image_shape``, else the first
+        episode's (None until then)."""
         return self._image_shape
 
     @property

@@ -359,7 +359,8 @@ class ShardActor:
         return [encode(out), self.size()]
 
     def stats(self) -> dict:
-        return self.shard.stats()
+        """The shard's :meth:`~mtd.replay.ReplayShard.stats` and the node it runs on."""
+        return {**self.shard.stats(), "node_id": ray.get_runtime_context().get_node_id()}
 
 
 def _split(batch: int, sizes: list[int], rng) -> list[int]:
@@ -461,14 +462,23 @@ class Learner:
         return _concat(parts) if parts and whole else None
 
     def _wait_for_data(self) -> None:
+        """Until a shard holds an episode, or the run stops. The size calls are waited on
+        with a timeout: shards never placed (a ``run.shard_resource`` no node defines) never
+        answer, and a plain ray.get there kept a stop from reaching the learner."""
+        pending = None
         while True:
-            sizes = ray.get([s.size.remote() for s in self.shards])
-            if sum(s["episodes"] for s in sizes) > 0:
-                ray.get(self.coordinator.set_ready.remote())
-                return
+            if pending is None:
+                pending = [s.size.remote() for s in self.shards]
+            ready, _ = ray.wait(pending, num_returns=len(pending), timeout=1.0)
+            if len(ready) == len(pending):
+                sizes, pending = ray.get(pending), None
+                if sum(s["episodes"] for s in sizes) > 0:
+                    ray.get(self.coordinator.set_ready.remote())
+                    return
             if ray.get(self.coordinator.status.remote())["stopped"]:
                 return
-            time.sleep(0.2)
+            if pending is None:
+                time.sleep(0.2)
 
     def publish(self) -> None:
         ref = ray.put(encode(self.agent.get_weights()))

@@ -38,8 +38,11 @@ STATE = "state.json"
 RESTART = {"max_restarts": -1, "max_task_retries": -1}
 # how long the driver waits for the env actors' tasks once the learner has ended (they have
 # no steps left to take, only their last sends): one that a cluster without the CPUs never
-# placed never returns, and ray.get on it kept the driver, and the run, for ever
-ENV_END_TIMEOUT_S = 300.0
+# placed never returns, and ray.get on it kept the driver, and the run, for ever. After a
+# stop (a signal, a failure) the shorter wait, well inside the stop windows of ray job stop
+# and the sweep (300 s), which must also hold the learner's final checkpoint
+ENV_END_TIMEOUT_S = 120.0
+ENV_END_STOPPED_TIMEOUT_S = 30.0
 
 
 class RunError(RuntimeError):
@@ -430,12 +433,14 @@ def _run_training(cfg, config_name, strategy, steps, seed, run_dir, spec, resume
                 log(f"\nstopping: {failure}")
                 ray.get(run.coordinator.stop.remote())  # the env actors wait on it otherwise
             actor_infos = []
-            _, late = (ray.wait(env_refs, num_returns=len(env_refs), timeout=ENV_END_TIMEOUT_S)
+            wait_s = (ENV_END_STOPPED_TIMEOUT_S if stopped_by_signal or failure
+                      else ENV_END_TIMEOUT_S)
+            _, late = (ray.wait(env_refs, num_returns=len(env_refs), timeout=wait_s)
                        if env_refs else ([], []))
             if late:  # never placed (see cpu_shortfall) or stuck: killed with the rest below
                 log(f"\nenv actor(s) {sorted(env_of[ref] for ref in late)} had not returned "
-                    f"{ENV_END_TIMEOUT_S:g} s after the learner ended (never placed, for want "
-                    "of CPUs?): left out of the summary")
+                    f"{wait_s:g} s after the learner ended (never placed, for want of CPUs?): "
+                    "left out of the summary")
             for ref in env_refs:
                 if ref in late:
                     continue
@@ -485,6 +490,8 @@ def _run_training(cfg, config_name, strategy, steps, seed, run_dir, spec, resume
         replay_episodes=None if shard_failed else sum(s["num_episodes"] for s in shard_stats),
         replay_episodes_per_shard=None if shard_failed else [s["num_episodes"]
                                                              for s in shard_stats],
+        shard_nodes=None if shard_failed else sorted({s.get("node_id") for s in shard_stats}
+                                                     - {None}),
         replay_per_variation=None if shard_failed else _sum_dicts(s["per_variation"]
                                                                   for s in shard_stats),
         policy_lag_mean=lag[0] / lag[1] if lag[1] else None,

@@ -212,6 +212,10 @@ def prepare(args: argparse.Namespace) -> dict:
         strategy, seed, steps = args.strategy, args.seed or 0, args.steps or 200_000
         if args.logdir:
             run_dir = Path(args.logdir)
+            if "RAY_JOB_CONFIG_JSON_ENV_VAR" in os.environ and not run_dir.is_absolute():
+                warned.append(f"warning: --logdir {args.logdir!r} is relative: under Ray Jobs "
+                              "it lands in the job's copy of the working directory, which "
+                              "Ray deletes later; give an absolute path (on shared storage)")
         else:
             base = Path(os.environ.get("MTD_RUNS_DIR") or _default_runs_dir())
             safe = strategy.replace("+", "_")

@@ -573,3 +573,20 @@ def test_every_command_refuses_a_malformed_command_line_in_one_line(capsys, modu
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith(f"error: {message}"), err
     assert "--help lists the arguments" in err and "usage:" not in err
+
+
+def test_a_relative_logdir_under_ray_jobs_is_warned_about(clean_env, monkeypatch):
+    """Under Ray Jobs the working directory is Ray's copy of the project, deleted later: a
+    relative --logdir put the run there without a word (only a missing one was handled)."""
+    monkeypatch.chdir(clean_env)
+    monkeypatch.setenv("RAY_JOB_CONFIG_JSON_ENV_VAR", "{}")
+    plan = launch.prepare(launch.parse_args(["--strategy", "cpa", "--config", "tiny",
+                                             "--logdir", "runs/x"]))
+    assert any("--logdir 'runs/x' is relative: under Ray Jobs" in w for w in plan["warnings"])
+    plan = launch.prepare(launch.parse_args(["--strategy", "cpa", "--config", "tiny",
+                                             "--logdir", str(clean_env / "abs")]))
+    assert not plan["warnings"]
+    monkeypatch.delenv("RAY_JOB_CONFIG_JSON_ENV_VAR")
+    plan = launch.prepare(launch.parse_args(["--strategy", "cpa", "--config", "tiny",
+                                             "--logdir", "runs/y"]))
+    assert not plan["warnings"]  # a plain launch: relative to where it was started

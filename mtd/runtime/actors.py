@@ -359,8 +359,10 @@ class ShardActor:
         return [encode(out), self.size()]
 
     def stats(self) -> dict:
-        """The shard's :meth:`~mtd.replay.ReplayShard.stats` and the node it runs on."""
-        return {**self.shard.stats(), "node_id": ray.get_runtime_context().get_node_id()}
+        """The shard's :meth:`~mtd.replay.ReplayShard.stats` and the node it runs on (None
+        outside Ray, where asking for the runtime context would start a local Ray)."""
+        node = ray.get_runtime_context().get_node_id() if ray.is_initialized() else None
+        return {**self.shard.stats(), "node_id": node}
 
 
 def _split(batch: int, sizes: list[int], rng) -> list[int]:

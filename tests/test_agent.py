@@ -403,6 +403,48 @@ def test_profile_keys_name_attributes_of_averaged_profiler_events():
             assert isinstance(getattr(event, key), (int, float)), (device, key)
 
 
+def test_a_cuda_profile_counts_each_kernel_once_and_lists_each_phase_once():
+    """On CUDA the profiler holds a phase twice (its host range and a GPU annotation) and a
+    kernel in two places (its own event and its host op's self device time): the bench listed
+    every phase twice and summed the op table to two or three times the GPU's time. Events
+    built as torch 2.13's kineto parser builds them: one phase, one op with a 300 us kernel,
+    the kernel's own event, the phase's 760 us GPU annotation."""
+    import types
+
+    from torch.autograd import DeviceType
+    from torch.autograd.profiler_util import EventList, FunctionEvent
+
+    from mtd.bench.learner import profile_text
+
+    def event(name, start, end, device=DeviceType.CPU, annotation=False, corr=0):
+        return FunctionEvent(id=corr, name=name, thread=0, start_us=start, end_us=end,
+                             fwd_thread=0, input_shapes=[], stack=[], scope=0, use_device="cuda",
+                             device_type=device, is_user_annotation=annotation,
+                             overload_name="")
+
+    phase = event("mtd/world_model_forward", 0, 1000, annotation=True)
+    op = event("aten::mm", 100, 200, corr=7)
+    op.append_kernel("sm90_gemm", 0, 300.0)
+    phase.append_cpu_child(op)
+    op.set_cpu_parent(phase)
+    kernel = event("sm90_gemm", 150, 450, device=DeviceType.CUDA)
+    gpu_phase = event("mtd/world_model_forward", 140, 900, DeviceType.CUDA, annotation=True)
+    events = EventList([phase, op, kernel, gpu_phase], use_device="cuda")
+    events._tree_built = True
+    prof = types.SimpleNamespace(key_averages=lambda group_by_input_shape=False:
+                                 events.key_averages(group_by_input_shape))
+    text = profile_text(prof, True, "fast-path (bf16)", 10)
+    phases = [line for line in text.splitlines() if line.endswith("(host 1.0 ms)")]
+    assert len(phases) == 1 and "0.3 ms  world_model_forward" in phases[0], text
+    assert text.count("world_model_forward") == 1, text  # not in the op tables either
+    assert "by op (self time, total 0 ms)" in text  # 0.3 ms of kernels, once
+    rows = [line.split() for line in text.splitlines() if "1x" in line]
+    assert [r[:4] for r in rows] == [["0.3", "ms", "1x", "aten::mm"]] * 2, text  # not its kernel
+    assert "sm90_gemm" not in text, text
+    cpu = profile_text(prof, False, "x", 10)  # CPU: every event is a host one, phases too
+    assert "mtd/world_model_forward" in cpu
+
+
 def test_adams_t_skips_the_steps_loss_scaling_skips():
     """fp16 (CUDA) scales losses; a step with inf gradients is skipped by GradScaler and not
     counted by fused AdamW, so the TF-style epsilon's t must not count it either (it ran one

@@ -82,6 +82,10 @@ def test_training_benchmark_refuses_bad_arguments_and_says_why(capsys, one_threa
     # finished, so no update can run, and the benchmark says so instead of dividing by zero
     assert training.main(["--config", "tiny", "--prefill", "1", "--updates", "1"]) == 1
     assert "no learner update ran" in capsys.readouterr().out
+    # one update: its "median of the others" was the cold update itself
+    assert training.main(["--config", "tiny", "--prefill", "40", "--updates", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "one cold update of" in out and "median" not in out.split("train_step")[1], out
 
 
 def test_training_benchmark_ends_the_prefill_where_the_policy_first_acts():

@@ -1,13 +1,10 @@
-"""Small helpers shared by the benchmarks: machine description and robust timing."""
+"""Small helpers shared by the benchmarks: machine description and argument checks."""
 
 from __future__ import annotations
 
 import argparse
 import os
 import platform
-import statistics
-import time
-from typing import Callable
 
 from mtd.cli import OneLineParser
 
@@ -105,18 +102,6 @@ def check_seed(parser, value: int, flag: str = "--seed") -> None:
     """``parser.error`` for a seed NumPy refuses, in ``mtd.launch``'s words."""
     if not 0 <= value < 2**32:
         parser.error(f"{flag} must be an integer in [0, 2**32), got {value}")
-
-
-def median_time(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
-    """Median wall time of ``fn()`` in seconds over ``repeats`` calls after ``warmup`` calls."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def check_device(p, device: str | None):

@@ -253,19 +253,39 @@ def _profile(agent, batch, rows: int) -> str:
         acts.append(ProfilerActivity.CUDA)
     with profile(activities=acts, record_shapes=True) as prof:
         agent.train_step(batch)
-    cuda = agent.device.type == "cuda"
-    key, total_key = PROFILE_KEYS[agent.device.type]
-    what = f"fast-path ({agent.precision.name})"
+    return profile_text(prof, agent.device.type == "cuda",
+                        f"fast-path ({agent.precision.name})", rows)
+
+
+def profile_text(prof, cuda: bool, what: str, rows: int) -> str:
+    """The phases and the op tables of a profile of one update.
+
+    On CUDA the profiler holds each piece of work more than once: a ``record_function``
+    phase on the host and again as a GPU annotation, and each kernel both as its own event
+    and in the self device time of the host op that launched it. So the phases and the
+    ranked ops are the host-side events (their device time is their kernels'), the phases
+    are left out of the op tables, and the total is the kernels' time, as PyTorch's own
+    table sums it; the tables listed every phase twice and counted kernels two or three
+    times before (pytorch/pytorch#130730)."""
+    from torch.autograd import DeviceType
+
+    key, total_key = PROFILE_KEYS["cuda" if cuda else "cpu"]
     inside = "GPU kernel time and host time" if cuda else "wall time"
     lines = [f"phases of one {what} update ({inside} inside each, ms):"]
     for e in prof.key_averages():
-        if e.key.startswith("mtd/"):
+        if e.key.startswith("mtd/") and (not cuda or e.device_type == DeviceType.CPU):
             host = f"  (host {e.cpu_time_total / 1e3:.1f} ms)" if cuda else ""
             lines.append(f"  {getattr(e, total_key) / 1e3:9.1f} ms  {e.key[4:]}{host}")
     for title, group in (("by op", False), ("by op and input shapes", True)):
-        events = sorted(prof.key_averages(group_by_input_shape=group),
-                        key=lambda e: getattr(e, key), reverse=True)
-        total = sum(getattr(e, key) for e in events) / 1e3
+        events = list(prof.key_averages(group_by_input_shape=group))
+        if cuda:
+            total = sum(e.self_device_time_total for e in events
+                        if e.device_type != DeviceType.CPU and not e.is_user_annotation) / 1e3
+            events = [e for e in events if e.device_type == DeviceType.CPU
+                      and not e.key.startswith("mtd/")]
+        else:
+            total = sum(getattr(e, key) for e in events) / 1e3
+        events.sort(key=lambda e: getattr(e, key), reverse=True)
         lines.append(f"profile of one {what} update, {title} (self time, total {total:.0f} ms):")
         for e in events[:rows]:
             shapes = f"  {e.input_shapes}" if group else ""
@@ -338,6 +358,9 @@ def main(argv: list[str] | None = None) -> int:
         agents["fast compiled"].train_step(batch)
         print(f"first compiled update (compilation): {time.perf_counter() - t0:.1f} s")
     load0 = os.getloadavg()[0]
+    if not args.warmup:
+        print("warning: --warmup 0: each path's first timed update is a cold one (kernel "
+              "generation and first allocations)")
     results = _time(agents, batch, repeats, args.warmup)
     print(_table(results, load0))
     for base_name, name, what in (("fp32 eager", "fast path", "the fast path"),

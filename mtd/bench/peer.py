@@ -281,6 +281,9 @@ def main(argv: list[str] | None = None) -> int:
     warmup = max(args.warmup, COMPILE_WARMUP) if args.peer_compile else args.warmup
     if warmup != args.warmup:
         print(f"--peer-compile: {warmup} untimed updates per agent (recompilations)")
+    if not warmup:
+        print("warning: --warmup 0: each agent's first timed update is a cold one (kernel "
+              "generation and first allocations)")
     results = _time(agents, batch, {name: args.repeats for name in agents}, warmup)
     for name, snapshot in before.items():  # a timed update that trains less would flatter it
         stuck = agents[name].unmoved(snapshot)

@@ -5,7 +5,8 @@ researcher's run would go, only short: ``--prefill`` random-policy env steps (de
 config's ``replay.prefill``), then ``--updates`` learner updates, one per ``run.train_every``
 env steps, acting with the agent's policy in between, relabeling with ``--strategy``. Prints
 
-* the seconds spent building the envs, then the prefill's env steps per second (random
+* the seconds spent setting up (the env spec, the envs, the replay shard and the first
+  resets), then the prefill's env steps per second (random
   policy, the env alone: from the loop's start to the policy's first action; env
   construction is not in it, nor the wait for a first finished episode that the first update
   may need);
@@ -153,15 +154,20 @@ def main(argv: list[str] | None = None) -> int:
     print(f"config {args.config} on {f['env']}: device {f['device']}, precision "
           f"{f['precision']}, batch {f['batch']} x {f['length']}, train_every {every}, "
           f"strategy {args.strategy}")
-    print(f"set-up: {cfg.run.envs_per_actor} envs built in {t_setup:.1f} s; prefill: {prefill} "
+    print(f"set-up: {cfg.run.envs_per_actor} envs, replay and first resets in {t_setup:.1f} s; "
+          f"prefill: {prefill} "
           f"env steps in {t_prefill:.1f} s ({prefill / max(t_prefill, 1e-9):.0f} env steps/s, "
           f"random policy)")
     print(f"training: {result.updates} updates, {result.env_steps - prefill} env steps in "
           f"{t_train:.1f} s ({f['train_updates_per_s']:.2f} updates/s, "
           f"{f['train_env_steps_per_s']:.1f} env steps/s end to end)")
-    print(f"learner train_step in the loop: median {f['train_step_median_s']:.3f} s, mean "
-          f"{f['train_step_mean_s']:.3f} s ({1 / f['train_step_median_s']:.2f} updates/s by the "
-          f"median), after a cold first update of {f['train_step_first_s']:.3f} s")
+    if len(times) < 2:  # its median and mean are the cold update's
+        print(f"learner train_step in the loop: one cold update of "
+              f"{f['train_step_first_s']:.3f} s (give --updates 2 or more for a warm figure)")
+    else:
+        print(f"learner train_step in the loop: median {f['train_step_median_s']:.3f} s, mean "
+              f"{f['train_step_mean_s']:.3f} s ({1 / f['train_step_median_s']:.2f} updates/s by "
+              f"the median), after a cold first update of {f['train_step_first_s']:.3f} s")
     for key, name in (("model_loss", "world-model loss"), ("task_accuracy", "task accuracy")):
         first, last = f[f"{key}_first"], f[f"{key}_last"]
         if first is not None:

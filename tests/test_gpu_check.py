@@ -56,6 +56,28 @@ def test_gpu_check_script_fails_when_a_step_fails(tmp_path):
     assert "versions: exit 0" in summary and "learner: exit 0" not in summary
 
 
+def test_gpu_check_script_stops_a_step_at_its_time_limit(tmp_path):
+    """MTD_CHECK_LIMIT (150 s by default): a step that hangs is killed at its limit, listed
+    with timeout's status, and the steps after it still run. The benches are replaced by a
+    hang (a PYTHON whose ``-m`` runs sleep); the versions step runs the real interpreter."""
+    fake = tmp_path / "python"
+    fake.write_text(f'#!/bin/sh\nif [ "$1" = -m ]; then exec sleep 60; fi\n'
+                    f'exec {sys.executable} "$@"\n')
+    fake.chmod(0o755)
+    env = dict(os.environ, OUT=str(tmp_path / "out"), PYTHON=str(fake),
+               MTD_CHECK_DEVICE="cpu", MTD_CHECK_COMPILE="0", MTD_CHECK_LIMIT="2",
+               MTD_CHECK_MIN_STEP="1", MTD_CHECK_WHEELS=str(tmp_path / "no-wheels"))
+    proc = subprocess.run(["bash", str(ROOT / "cluster" / "gpu-check.sh")], env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    summary = (tmp_path / "out" / "summary.txt").read_text().splitlines()
+    assert [line.split(":")[0] for line in summary] == ["versions", "learner", "training",
+                                                        "profile"]
+    # (the real versions step may or may not import torch within 2 s: not asserted)
+    assert all(" exit 124 in " in line for line in summary[1:]), summary  # killed at 2 s
+    assert (tmp_path / "out" / "learner.txt").read_text().startswith("== learner (limit 2 s)")
+
+
 def test_gpu_check_script_skips_the_steps_its_budget_cannot_hold(tmp_path):
     # the device call's timeout is 420 s and five steps of 150 s would not fit: steps share
     # one budget, and a step that would get less than MTD_CHECK_MIN_STEP seconds is skipped

@@ -85,6 +85,15 @@ def _kept(arr: np.ndarray) -> np.ndarray:
     return _owned(arr)
 
 
+def _check_count(name: str, value, optional: bool = False) -> None:
+    """``value`` must be a positive integer (bools are not), or None when ``optional``."""
+    if optional and value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be a positive integer{' or None' if optional else ''}, "
+                         f"got {value!r}")
+
+
 class ReplayShard:
     """Finished episodes of one K, sampled as relabeled windows.
 
@@ -108,16 +117,9 @@ class ReplayShard:
     def __init__(self, capacity_steps: int, directory: str | Path | None = None, seed: int = 0,
                  num_actions: int | None = None, num_tasks: int | None = None,
                  image_shape=None):
-        if isinstance(capacity_steps, bool) or not isinstance(capacity_steps, (int, np.integer)) \
-                or capacity_steps < 1:
-            raise ValueError(f"capacity_steps must be a positive integer, got {capacity_steps!r}")
-        if num_actions is not None and (isinstance(num_actions, bool) or not isinstance(
-                num_actions, (int, np.integer)) or num_actions < 1):
-            raise ValueError(f"num_actions must be a positive integer or None, got "
-                             f"{num_actions!r}")
-        if num_tasks is not None and (isinstance(num_tasks, bool) or not isinstance(
-                num_tasks, (int, np.integer)) or num_tasks < 1):
-            raise ValueError(f"num_tasks must be a positive integer or None, got {num_tasks!r}")
+        _check_count("capacity_steps", capacity_steps)
+        _check_count("num_actions", num_actions, optional=True)
+        _check_count("num_tasks", num_tasks, optional=True)
         if image_shape is not None:
             try:
                 image_shape = tuple(operator.index(n) for n in image_shape)

@@ -186,7 +186,8 @@ def cpu_shortfall(run, resources: dict) -> str | None:
 def placement_warnings(run, resources: dict) -> list[str]:
     """What the driver prints before it starts the actors on a cluster with ``resources``:
     :func:`cpu_shortfall`, and a ``run.shard_resource`` that no node defines now."""
-    out = [w for w in (cpu_shortfall(run, resources),) if w]
+    short = cpu_shortfall(run, resources)
+    out = [short] if short else []
     if run.shard_resource and run.shard_resource not in resources:
         out.append(f"warning: no node defines the resource run.shard_resource names "
                    f"({run.shard_resource!r}) now: the replay shards and the evaluator wait "

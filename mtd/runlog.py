@@ -51,7 +51,7 @@ __all__ = [
     "episode_stats", "StatsWriter", "read_stats", "filter_stats", "summaries_from_stats",
     "EpisodeTracker",
     "make_run_info", "write_run_info", "read_run_info", "write_summary", "read_summary",
-    "is_run_dir", "atomic_write_json",
+    "is_run_dir", "atomic_write_json", "tb_writer",
 ]
 
 RUN_INFO = "run.json"
@@ -391,6 +391,18 @@ class EpisodeTracker:
 
 
 # -- run.json and summary.json -----------------------------------------------------------------
+
+def tb_writer(path: str | os.PathLike, continues_from: int | None = None):
+    """A TensorBoard ``SummaryWriter`` on ``path``. ``continues_from``: the step a restarted
+    process goes on from (a restored learner's checkpoint, a resume's env steps); what the
+    process before it logged after that step is purged from TensorBoard's view (its marker,
+    a session start at ``continues_from + 1``), instead of both histories being drawn over
+    the same steps."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    purge = None if continues_from is None else int(continues_from) + 1
+    return SummaryWriter(str(path), purge_step=purge)
+
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
     """Writes JSON to a temp file in the same directory, fsyncs it and renames it over ``path``

@@ -127,7 +127,8 @@ def test_a_shard_emptied_between_poll_and_sample_gives_no_short_batch(fake_ray):
 
 def test_a_stop_reaches_a_learner_whose_shards_are_all_empty(fake_ray):
     """Every shard answering empty (their directories lost) kept the learner retrying every
-    0.1 s for ever, and a Ctrl-C never reached that loop: the driver waited on it."""
+    0.1 s for ever, and a Ctrl-C never reached that loop: the driver waited on it. The update
+    granted before the stop is handed back: it was counted as trained."""
 
     class Coordinator:
         grants = 0
@@ -138,6 +139,9 @@ def test_a_stop_reaches_a_learner_whose_shards_are_all_empty(fake_ray):
         def acquire_updates(self, n, epoch):
             self.grants += 1
             return 1
+
+        def return_updates(self, n, epoch):
+            self.grants -= n
 
         def set_ready(self):
             pass
@@ -153,7 +157,8 @@ def test_a_stop_reaches_a_learner_whose_shards_are_all_empty(fake_ray):
     learner.wait_s = learner.train_s = 0.0
     learner.restored = False
     info = learner.run()
-    assert info["updates"] == 0 and coordinator.grants == 1
+    # the one update granted before the stop was handed back (summary.json read 1)
+    assert info["updates"] == 0 and coordinator.grants == 0
     assert saved == ["checkpoint", "publish"]  # the final checkpoint, as at any stop
     assert fake_ray == [0.1, 0.1, 0.1]
 
@@ -191,3 +196,25 @@ def test_an_env_actor_takes_new_weights_only_once_they_are_on_its_node(fake_ray,
     actor._poll_weights()
     assert actor.policy is not None and actor.version == 5 and actor.epoch == 1
     assert actor.policy.version == 5
+
+
+def test_a_restored_learner_purges_what_its_predecessor_logged_after_the_checkpoint(tmp_path):
+    """A learner restarted from its checkpoint at update 4 logs 5, 6, ... again; the dead one
+    had logged up to 8, and TensorBoard drew both histories over 5-8 (zig-zag curves). The
+    restored learner's writer purges steps above its checkpoint."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    def log(restored, updates0, steps):
+        learner = actors.Learner.__new__(actors.Learner)
+        learner.run_dir, learner._writer = tmp_path, None
+        learner.restored, learner._updates0 = restored, updates0
+        for step in steps:
+            learner.writer.add_scalar("train/loss", float(10 * restored + step), step)
+        learner.writer.close()
+
+    log(False, 0, range(2, 9, 2))  # logged at 2, 4, 6, 8; checkpointed at 4; killed
+    log(True, 4, range(6, 11, 2))  # restored at 4: logs 6, 8, 10
+    acc = EventAccumulator(str(tmp_path / "tb" / "learner"))
+    acc.Reload()
+    seen = [(e.step, e.value) for e in acc.Scalars("train/loss")]
+    assert seen == [(2, 2.0), (4, 4.0), (6, 16.0), (8, 18.0), (10, 20.0)]

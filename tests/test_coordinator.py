@@ -124,6 +124,28 @@ def test_a_dead_learners_waiting_call_grants_nothing_after_a_restore():
     assert asyncio.run(scenario()) == (True, 0, 1, 1)
 
 
+def test_updates_handed_back_leave_the_count_at_what_was_trained():
+    """A learner that a stop reaches after its grant hands the update back: summary.json
+    read one update above the checkpoint. A dead learner's epoch hands back nothing."""
+    async def scenario():
+        c = Coordinator(train_every=5, prefill=10, budget=1000, tolerance=0.05)
+        old = await c.restore(0)
+        await c.set_ready()
+        c.limiter.inserts = 10 + 5 * 3
+        granted = [await c.acquire_updates(1, old) for _ in range(2)]
+        new = await c.restore(2)
+        await c.return_updates(1, old)  # the dead learner's: ignored
+        counts = [c.limiter.updates]
+        granted.append(await c.acquire_updates(1, new))
+        await c.return_updates(1, new)
+        counts.append(c.limiter.updates)
+        await c.return_updates(5, new)  # never below zero
+        counts.append(c.limiter.updates)
+        return granted, counts
+
+    assert asyncio.run(scenario()) == ([1, 1, 1], [2, 2, 0])
+
+
 def test_the_first_reported_episode_makes_the_limiter_ready_without_the_learner():
     """Env steps are unlimited only until replay holds data: a learner slow to start (a GPU to
     wait for) no longer lets the env actors spend the budget at random."""

@@ -404,6 +404,19 @@ def _resume_after_sigterm(tmp_path, ray_tmp):
     assert final["learner_restored"] is True
     assert final["episodes"] > first["episodes"]
     assert final["replay_episodes"] >= min(episodes_on_disk, 1)
+    # TensorBoard: the resume and its restored learner each wrote the purge marker of the
+    # step they went on from (a kill after the last state.json hides what came after it)
+    assert _purge_steps(run_dir / "tb") == [first["env_steps"] + 1]
+    assert _purge_steps(run_dir / "tb" / "learner") == [ckpt_updates + 1]
+
+
+def _purge_steps(tb_dir):
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+    from tensorboard.compat.proto.event_pb2 import SessionLog
+
+    return [event.step for path in sorted(tb_dir.glob("events.out.tfevents.*"))
+            for event in EventFileLoader(str(path)).Load()
+            if event.HasField("session_log") and event.session_log.status == SessionLog.START]
 
 
 @pytest.fixture(scope="module")

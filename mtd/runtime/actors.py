@@ -423,9 +423,11 @@ class Learner:
     @property
     def writer(self):
         if self._writer is None:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self._writer = SummaryWriter(str(self.run_dir / runlog.TB_DIR / "learner"))
+            # a restored learner goes on from its checkpoint: the steps its predecessor logged
+            # after it (training thrown away) are purged from TensorBoard's view, which
+            # otherwise drew both histories over the same updates (the curves zig-zagged)
+            self._writer = runlog.tb_writer(self.run_dir / runlog.TB_DIR / "learner",
+                                            self._updates0 if self.restored else None)
         return self._writer
 
     def _request(self) -> list:
@@ -517,7 +519,8 @@ class Learner:
                     if ray.get(self.coordinator.status.remote())["stopped"]:
                         break
                     time.sleep(0.1)
-            if batch is None:
+            if batch is None:  # stopped: the grant is handed back, not counted as trained
+                ray.get(self.coordinator.return_updates.remote(granted, self.epoch))
                 break
             t1 = time.perf_counter()
             self.wait_s += t1 - t0

@@ -90,6 +90,15 @@ class Coordinator:
         await self._notify()
         return granted
 
+    async def return_updates(self, n: int, epoch: int | None = None) -> None:
+        """Takes back ``n`` granted updates that the learner did not train (a stop reached it
+        while it waited for the batch), so that the run's update count stays its checkpoint's;
+        a dead learner's epoch returns nothing (its restore has set the count)."""
+        if epoch is not None and epoch != self._epoch:
+            return
+        self.limiter.updates -= max(0, min(int(n), self.limiter.updates))
+        await self._notify()
+
     async def set_ready(self) -> None:
         self.limiter.ready = True
         await self._notify()

@@ -276,8 +276,6 @@ def run_training(cfg: Config, config_name: str, strategy: str, steps: int, seed:
 
 def _run_training(cfg, config_name, strategy, steps, seed, run_dir, spec, resume, progress,
                   poll_s, log, checkpoint_updates, flag) -> dict:
-    from torch.utils.tensorboard import SummaryWriter
-
     run_dir = Path(run_dir)
     t_start = time.time()
     # resumed runs keep their history, training and greedy evaluation alike (TensorBoard's
@@ -329,7 +327,10 @@ def _run_training(cfg, config_name, strategy, steps, seed, run_dir, spec, resume
         # greedy evaluation while summary.json said finished with no word of it
         eval_ref = run.evaluator.run.remote() if run.evaluator is not None else None
         lag = [0.0, 0]  # sum, count
-        writer = SummaryWriter(str(run_dir / runlog.TB_DIR))
+        # a resume goes on from state.json's env steps: anything the last segment logged past
+        # them (a kill between the scalars and state.json) is purged from TensorBoard's view
+        writer = runlog.tb_writer(run_dir / runlog.TB_DIR,
+                                  state["env_steps"] if resume else None)
         bar = _Progress(steps, state["env_steps"], progress)
         stopped_by_signal = False
         status = ray.get(run.coordinator.status.remote())

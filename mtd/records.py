@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import struct
 import zlib
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import msgpack
 import numpy as np
@@ -44,6 +44,7 @@ __all__ = [
     "encode",
     "decode",
     "num_steps",
+    "entry_nbytes",
 ]
 
 # key -> (dtype, trailing shape) where "K" stands for the number of tasks and "I" for the
@@ -64,6 +65,14 @@ OPTIONAL: dict[str, np.dtype] = {"policy_version": np.dtype(np.int64),
 
 class RecordError(ValueError):
     """A record or its encoded bytes are malformed; the message names the field."""
+
+
+def entry_nbytes(num_tasks: int, image_shape: Sequence[int]) -> int:
+    """Bytes one entry (step) of a record takes in its arrays, for ``num_tasks`` tasks and
+    images of ``image_shape``: what a replay shard holds in memory per stored step (12,411
+    at Crafter's 64 x 64 x 3 and 22 tasks, 99 % of it the image)."""
+    sizes = {"K": int(num_tasks), "I": int(np.prod(image_shape))}
+    return sum(dtype.itemsize * sizes.get(tail, 1) for dtype, tail in REQUIRED.values())
 
 
 def num_steps(record: Mapping[str, np.ndarray]) -> int:

@@ -190,6 +190,25 @@ def test_an_env_actor_never_placed_does_not_hold_the_run_for_ever(tmp_path):
     assert "kill env-pending" in out["events"]
 
 
+def test_a_replay_bigger_than_the_clusters_memory_is_named_before_the_actors_start():
+    """The paper preset's 2M replay steps are 23 GiB in the shards' memory: on this 24 GiB
+    machine (Ray's memory resource 17.5 GiB) such a run failed hours in, when replay filled,
+    with no word at its start."""
+    from mtd.config import load_config
+    from mtd.runtime.driver import memory_shortfall
+
+    spec = {"num_tasks": 22, "image_shape": (64, 64, 3)}
+    paper = load_config("paper")
+    warning = memory_shortfall(paper, spec, {"CPU": 2.0, "memory": 17.5 * 2**30})
+    assert warning.startswith("warning: replay.capacity=2,000,000 steps of 12,411 bytes is "
+                              "23.1 GiB in the replay shards' memory once full, and the "
+                              "cluster has 17.5 GiB"), warning
+    assert memory_shortfall(paper, spec, {"CPU": 2.0, "memory": 24 * 2**30}) is None
+    laptop = load_config("laptop")  # 200k steps, 2.3 GiB: a laptop's 8 GiB hold it
+    assert memory_shortfall(laptop, spec, {"memory": 8 * 2**30}) is None
+    assert memory_shortfall(paper, spec, {"CPU": 2.0}) is None  # the cluster does not say
+
+
 def test_a_cluster_short_of_cpus_is_named_before_the_actors_start():
     from mtd.config import load_config
     from mtd.runtime.driver import cpu_shortfall

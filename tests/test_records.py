@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from mtd.envs import MultiTaskCrafter
-from mtd.records import EpisodeBuilder, RecordError, decode, encode, num_steps, validate
+from mtd.records import (EpisodeBuilder, RecordError, decode, encode, entry_nbytes, num_steps,
+                         validate)
 
 
 def random_record(n=12, k=5, seed=0, size=8):
@@ -54,6 +55,9 @@ def test_builder_from_env_episode():
     np.testing.assert_array_equal(rec["task_reward"][1:], np.stack(rewards))
     assert rec["is_first"][0] and rec["is_last"][-1] and rec["is_terminal"][-1] == term
     assert rec["action"][0] == 0 and int(rec["policy_version"]) == 3
+    # what the driver's memory warning counts per stored step
+    per_entry = sum(arr.nbytes for arr in rec.values() if arr.ndim) / n
+    assert per_entry == entry_nbytes(22, (64, 64, 3)) == 12411
 
 
 def test_codec_exact_round_trip():

@@ -31,6 +31,7 @@ import ray
 from mtd import runlog
 from mtd.atomic import make_dirs, remove_stale_temps
 from mtd.config import Config, config_to_dict
+from mtd.records import entry_nbytes
 from mtd.runtime.actors import EnvActor, EvalActor, Learner, ShardActor, policy_lags
 from mtd.runtime.coordinator import Coordinator
 
@@ -183,6 +184,23 @@ def cpu_shortfall(run, resources: dict) -> str | None:
             "run.num_env_actors or add nodes")
 
 
+def memory_shortfall(cfg: Config, spec: dict, resources: dict) -> str | None:
+    """A warning when the replay shards, once full, would hold more than the cluster's memory
+    (Ray's ``memory`` resource, what each node leaves beside its object store): the shards
+    keep every stored step in memory, so such a run fails hours in, when replay fills (the
+    paper preset's 2M steps are 23 GiB). None when it fits, or the cluster does not say."""
+    have = resources.get("memory", 0)
+    per_step = entry_nbytes(spec["num_tasks"], spec["image_shape"])
+    need = cfg.replay.capacity * per_step
+    if not have or need <= have:
+        return None
+    return (f"warning: replay.capacity={cfg.replay.capacity:,} steps of {per_step:,} bytes is "
+            f"{need / 2**30:.1f} GiB in the replay shards' memory once full, and the cluster "
+            f"has {have / 2**30:.1f} GiB (Ray's memory resource): the run runs out of memory "
+            "before replay is full, unless an autoscaler adds nodes; lower replay.capacity or "
+            "add nodes")
+
+
 def placement_warnings(run, resources: dict) -> list[str]:
     """What the driver prints before it starts the actors on a cluster with ``resources``:
     :func:`cpu_shortfall`, and a ``run.shard_resource`` that no node defines now."""
@@ -201,8 +219,9 @@ def start_actors(cfg: Config, spec: dict, strategy: str, run_dir: Path, seed: in
     cfg_dict = config_to_dict(cfg)
     r = cfg.run
     resources = ray.cluster_resources()
-    for warning in placement_warnings(r, resources):
-        log(warning)
+    for warning in [*placement_warnings(r, resources), memory_shortfall(cfg, spec, resources)]:
+        if warning:
+            log(warning)
     name = lambda role: {"name": actor_name(run_dir, role)}  # noqa: E731
     coordinator = ray.remote(num_cpus=0)(Coordinator).options(**name("coordinator")).remote(
         r.train_every, cfg.replay.prefill, budget, r.ratio_tolerance, inserts, updates)

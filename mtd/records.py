@@ -23,7 +23,11 @@ a random id the sender gives the episode so that a replay shard stores a retried
 (:meth:`mtd.replay.ReplayShard.add`).
 
 The codec is msgpack with NumPy arrays as an ext type (dtype, shape, raw bytes) and a CRC32 of
-the body, so truncated or corrupt bytes are refused. There is no pickle anywhere.
+the body, so truncated or corrupt bytes are refused. There is no pickle anywhere. The two
+sides read and write the same things: :func:`encode` refuses what :func:`decode` would not
+read back as it was (non-string map keys, ext values, structured or masked arrays), and
+:func:`decode` refuses what msgpack reads but our encoder never writes (msgpack timestamps,
+bytes map keys, void arrays) as corrupt bytes.
 """
 
 from __future__ import annotations
@@ -287,8 +291,8 @@ def _ext_hook(code: int, data: bytes):
                           f"{_META_MAX} bytes") from None
     offset = unpacker.tell()
     dtype = np.dtype(dtype_str)
-    if dtype.hasobject:
-        raise RecordError("corrupt record bytes: object dtype")
+    if dtype.hasobject or dtype.kind == "V":  # encode writes neither (nor structured ones)
+        raise RecordError(f"corrupt record bytes: {dtype.str} dtype")
     count = int(np.prod(shape, dtype=np.int64))
     if len(data) - offset != count * dtype.itemsize:
         raise RecordError(f"corrupt record bytes: array of shape {shape} and dtype {dtype} "
@@ -307,22 +311,28 @@ def _array_bytes(obj) -> int:
     return 0
 
 
-def _check_keys(obj, where: str) -> None:
-    """Refuses what :func:`decode` would refuse: map keys other than strings, and msgpack
-    ext values of our own making (msgpack packs them as they are; decode knows only its
-    arrays')."""
-    if isinstance(obj, msgpack.ExtType):
-        raise TypeError(f"cannot encode {where}: a msgpack ExtType (code {obj.code}); only "
-                        "NumPy arrays become ext values")
+def _unreadable(obj, where: str) -> str | None:
+    """What in ``obj`` :func:`decode` does not read back: map keys other than strings, msgpack
+    ext values of another's making (msgpack packs an ``ExtType`` as it is, and reads its own
+    timestamp ext as a ``Timestamp``); None when there is none."""
+    if isinstance(obj, (msgpack.ExtType, msgpack.Timestamp)):
+        what = (f"ExtType (code {obj.code})" if isinstance(obj, msgpack.ExtType)
+                else "Timestamp")
+        return f"{where}: a msgpack {what}; only NumPy arrays become ext values"
     if isinstance(obj, Mapping):
         for key, value in obj.items():
             if not isinstance(key, str):
-                raise TypeError(f"cannot encode {where}: map key {key!r} is a "
-                                f"{type(key).__name__}; keys must be strings")
-            _check_keys(value, f"{where}[{key!r}]")
+                return (f"{where}: map key {key!r} is a {type(key).__name__}; keys must be "
+                        "strings")
+            problem = _unreadable(value, f"{where}[{key!r}]")
+            if problem:
+                return problem
     elif isinstance(obj, (list, tuple)):
         for i, value in enumerate(obj):
-            _check_keys(value, f"{where}[{i}]")
+            problem = _unreadable(value, f"{where}[{i}]")
+            if problem:
+                return problem
+    return None
 
 
 def encode(record: Mapping[str, Any]) -> bytes:
@@ -334,7 +344,9 @@ def encode(record: Mapping[str, Any]) -> bytes:
     if not isinstance(record, Mapping):
         raise TypeError(f"cannot encode a {type(record).__name__}: a record is a dict with "
                         "string keys")
-    _check_keys(record, "record")
+    problem = _unreadable(record, "record")
+    if problem:
+        raise TypeError(f"cannot encode {problem}")
     packer = msgpack.Packer(default=_default, use_bin_type=True,
                             buf_size=_array_bytes(record) + 65536)
     body = packer.pack(dict(record))
@@ -369,4 +381,7 @@ def decode(data: bytes) -> dict[str, Any]:
         raise RecordError(f"corrupt record bytes: {type(exc).__name__}: {exc}") from exc
     if not isinstance(obj, dict):
         raise RecordError(f"corrupt record bytes: top level is {type(obj).__name__}, not a map")
+    problem = _unreadable(obj, "record")  # what msgpack reads but encode never writes
+    if problem:
+        raise RecordError(f"corrupt record bytes: {problem}")
     return obj

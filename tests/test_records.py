@@ -303,6 +303,20 @@ def test_decode_refuses_an_array_payload_with_extra_bytes():  # mutant D7
         decode(data)
 
 
+@pytest.mark.parametrize("body, match", [
+    (msgpack.packb({"t": msgpack.Timestamp(5)}), r"record\['t'\]: a msgpack Timestamp"),
+    (msgpack.packb({"a": {b"k": 1}}, use_bin_type=True), r"record\['a'\]: map key b'k'"),
+    (msgpack.packb({"v": msgpack.ExtType(1, msgpack.packb(["|V12", [2]]) + bytes(24))}),
+     r"\|V12 dtype"),
+], ids=["timestamp", "bytes-key", "void-array"])
+def test_decode_refuses_what_encode_never_writes(body, match):
+    """msgpack read these back (a Timestamp object, bytes map keys, an opaque void array) and
+    only validate or the checkpoint checks refused them later, with a stranger message."""
+    data = encode({})[:5] + struct.pack("<I", zlib.crc32(body)) + body
+    with pytest.raises(RecordError, match="corrupt record bytes: .*" + match):
+        decode(data)
+
+
 def _builder_obs(task, k=3):
     return {"image": np.full((4, 4, 3), task, np.uint8), "task": np.eye(k, dtype=np.float32)[task]}
 

@@ -588,9 +588,12 @@ def test_a_file_with_a_bytes_field_name_is_skipped(tmp_path):
     body = msgpack.packb(record, default=_default, use_bin_type=True)
     (tmp_path / "000000000003.mtde").write_bytes(
         _HEADER.pack(_MAGIC, _VERSION, zlib.crc32(body)) + body)
-    shard = _reload_expecting_skip(tmp_path, "000000000003.mtde", "non-string field name")
+    # refused by decode (since the twenty-fourth session; validate's "non-string field name"
+    # before), the file skipped as before
+    refused = r"corrupt record bytes: record: map key b'x' is a bytes"
+    shard = _reload_expecting_skip(tmp_path, "000000000003.mtde", refused)
     assert shard.episode_ids() == [0, 1, 2]
-    with pytest.raises(RecordError, match="non-string field name"):
+    with pytest.raises(RecordError, match=refused):
         shard.add_encoded((tmp_path / "000000000003.mtde").read_bytes())
 
 

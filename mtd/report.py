@@ -115,9 +115,12 @@ def expand_paths(paths: Sequence[str | Path], skipped: list | None = None) -> li
 
     A path that does not exist is an error (a typo). One that exists but is neither (a stray
     file or folder that ``runs/*`` picks up) is an error when it is all that was given, else
-    it is appended to ``skipped`` (when given; :func:`main` prints them) and left out."""
+    it is appended to ``skipped`` as ``(path, why)`` (when given; :func:`main` prints them)
+    and left out; so is a sub-folder of a folder of runs that holds runs itself (it is not
+    read: one level only)."""
     out: list[Path] = []
     strays: list[Path] = []
+    nested: list[Path] = []
     for p in map(Path, paths):
         if runlog.is_run_dir(p):
             out.append(p)
@@ -125,15 +128,22 @@ def expand_paths(paths: Sequence[str | Path], skipped: list | None = None) -> li
         if not p.exists():
             raise runlog.RunDirError(f"{p} does not exist (give run directories or folders "
                                      "of them)")
-        children = sorted(c for c in p.iterdir() if runlog.is_run_dir(c)) if p.is_dir() else []
+        subs = sorted(p.iterdir()) if p.is_dir() else []
+        children = [c for c in subs if runlog.is_run_dir(c)]
         if not children:
             strays.append(p)
         out.extend(children)
+        if children:  # a folder of runs beside runs (runs/sweep/ in runs/): named, not taken
+            nested.extend(c for c in subs if c.is_dir() and not runlog.is_run_dir(c)
+                          and any(runlog.is_run_dir(g) for g in c.iterdir()))
     if strays and (not out or skipped is None):
         raise runlog.RunDirError(f"{strays[0]} is not a run directory (no {runlog.RUN_INFO}) "
                                  "and holds none")
     if skipped is not None:
-        skipped.extend(strays)
+        skipped.extend((p, f"not a run directory (no {runlog.RUN_INFO}) and holds none")
+                       for p in strays)
+        skipped.extend((c, "holds run directories one level down, which are not read: pass "
+                           "it too, to report them") for c in nested)
     seen, unique = set(), []
     for p in out:
         key = p.resolve()
@@ -228,7 +238,7 @@ def _runs_section(runs: Sequence[RunData], steps: int | None) -> list[str]:
         budget = int(r.info.get("steps", 0))
         run_steps = r.summary.get("env_steps") if r.summary else None
         note = ""
-        want = min(steps, budget) if steps else budget
+        want = _scored_budget(r, steps)
         if r.covered < want and r.status != "finished":
             note = f" ({100.0 * r.covered / max(want, 1):.0f} % of {want:,})"
         status = r.status
@@ -255,6 +265,18 @@ def _runs_section(runs: Sequence[RunData], steps: int | None) -> list[str]:
     if empty:
         out += ["", f"Runs without training episodes yet (left out of the tables): "
                     f"{', '.join(empty)}."]
+    out += [line for warning in comparability_warnings(runs, steps)
+            for line in ("", f"**Warning**: {warning}")]
+    return out
+
+
+def comparability_warnings(runs: Sequence[RunData], steps: int | None) -> list[str]:
+    """Why the scores tables may compare unlike runs: within a strategy (configs, budgets,
+    repeated seeds), between strategies (the table ranks them: until the twenty-fourth session
+    a 200k-step nr beside a 1M-step cpa of another train_every passed without a word), and
+    runs scored as full seeds that covered only part of their budget (a run that failed
+    early)."""
+    out = []
     # the configs themselves, not their names: two `paper` runs with other --set values are
     # unlike, `paper` and `configs/paper.yaml` alike (until the twenty-second session the
     # names were compared, which missed the one and flagged the other)
@@ -262,27 +284,51 @@ def _runs_section(runs: Sequence[RunData], steps: int | None) -> list[str]:
     for r in runs:
         configs.setdefault(r.strategy, []).append(_flat_config(r.info.get("config")))
     differing = {s: _differing_keys(c) for s, c in configs.items()}
-    mixed = [f"{s} ({', '.join(keys[:4])}{', ...' if len(keys) > 4 else ''})"
-             for s, keys in differing.items() if keys]
+    mixed = [f"{s} ({_some(keys)})" for s, keys in differing.items() if keys]
     if mixed:
-        out += ["", f"**Warning**: strategies {'; '.join(mixed)} mix runs of different "
-                    "configs (the keys named differ between their runs); their means compare "
-                    "unlike runs."]
+        out.append(f"strategies {'; '.join(mixed)} mix runs of different configs (the keys "
+                   "named differ between their runs); their means compare unlike runs.")
+    across = [k for k in _differing_keys([c for cs in configs.values() for c in cs])
+              if not any(k in keys for keys in differing.values())]
+    if len(configs) > 1 and across:
+        out.append(f"the strategies were run with different configs ({_some(across)} differ "
+                   "between strategies): the tables rank unlike runs.")
     budgets, seeds = {}, {}
     for r in runs:  # the budget each run is scored over: its own, or --steps below it
-        budget = int(r.info.get("steps", 0))
-        budgets.setdefault(r.strategy, set()).add(min(budget, steps) if steps else budget)
+        budgets.setdefault(r.strategy, set()).add(_scored_budget(r, steps))
         seeds.setdefault(r.strategy, []).append(r.seed)
     mixed = [s for s, b in budgets.items() if len(b) > 1]
     if mixed:
-        out += ["", f"**Warning**: strategies {', '.join(mixed)} mix runs of different "
-                    "budgets (e.g. the paper's 200k and 1M stages); their means average "
-                    "unlike runs: report each stage on its own, or pass `--steps`."]
+        out.append(f"strategies {', '.join(mixed)} mix runs of different budgets (e.g. the "
+                   "paper's 200k and 1M stages); their means average unlike runs: report "
+                   "each stage on its own, or pass `--steps`.")
+    elif len({b for bs in budgets.values() for b in bs}) > 1:
+        each = ", ".join(f"{s} {next(iter(b)):,}" for s, b in budgets.items())
+        out.append(f"the strategies are scored over different budgets ({each} env steps): "
+                   "the tables rank unlike runs; pass `--steps` at the smallest.")
     repeated = [s for s, n in seeds.items() if len(n) > len(set(n))]
     if repeated:
-        out += ["", f"**Warning**: strategies {', '.join(repeated)} hold several runs of one "
-                    "seed; they count as separate seeds in the means and deviations."]
+        out.append(f"strategies {', '.join(repeated)} hold several runs of one seed; they count "
+                   "as separate seeds in the means and deviations.")
+    partial = [f"`{r.label}` ({100.0 * r.covered / max(_scored_budget(r, steps), 1):.0f} % of "
+               f"{_scored_budget(r, steps):,})" for r in runs
+               if r.result is not None and r.status != "finished"
+               and r.covered < _scored_budget(r, steps)]
+    if partial:
+        out.append(f"runs {', '.join(partial)} have not covered the budget they are scored "
+                   "over (stopped, failed or still running), yet count as full seeds in the "
+                   "means: continue them (`--resume`), pass `--steps` at their coverage, or "
+                   "leave them out.")
     return out
+
+
+def _some(keys: Sequence[str]) -> str:
+    return ", ".join(keys[:4]) + (", ..." if len(keys) > 4 else "")
+
+
+def _scored_budget(r: RunData, steps: int | None) -> int:
+    budget = int(r.info.get("steps", 0))
+    return min(budget, steps) if steps else budget
 
 
 def _flat_config(config) -> dict:
@@ -483,16 +529,19 @@ def plot_curve(run: RunData, path: Path, window: int) -> list[str]:
 # -- driver ------------------------------------------------------------------------------------
 
 def _labels(runs: Sequence[RunData]) -> None:
-    names = [r.path.name for r in runs]
-    for r in runs:
-        base = r.path.name if names.count(r.path.name) == 1 else f"{r.strategy}-seed{r.seed}"
-        r.label = base
-    seen: dict[str, int] = {}
-    for r in runs:  # still equal (two runs of one strategy and seed): number them
-        n = seen.get(r.label, 0)
-        seen[r.label] = n + 1
-        if n:
-            r.label = f"{r.label}-{n + 1}"
+    """A label per run, unique (its curve's file name): the folder's name, else strategy and
+    seed, numbered while taken (``a/cpa-seed0``, ``b/cpa-seed0`` and ``c/cpa-seed0-2`` gave two
+    runs one label and one curve overwrote the other until the twenty-fourth session)."""
+    names = [r.path.resolve().name for r in runs]  # (the name of "." is "")
+    taken: set[str] = set()
+    for r, name in zip(runs, names):
+        base = name if names.count(name) == 1 else f"{r.strategy}-seed{r.seed}"
+        label, n = base, 1
+        while label in taken or (label != name and label in names):
+            n += 1
+            label = f"{base}-{n}"
+        r.label = label
+        taken.add(label)
 
 
 def build_report(paths: Sequence[str | Path], steps: int | None = None,
@@ -573,6 +622,7 @@ def write_report(paths: Sequence[str | Path], out: str | Path, steps: int | None
                   "assigned_score": r.result["assigned_score"] if r.result else None}
                  for r in runs],
         "strategies": agg, "eval": eval_agg, "plots": plots,
+        "warnings": comparability_warnings(runs, steps),
     }
     runlog.atomic_write_json(out / "report.json", data)
     for name in old_plots - _plot_files(plots):  # an earlier report's, not redrawn: stale
@@ -628,9 +678,10 @@ def main(argv: list[str] | None = None) -> int:
     except (runlog.RunDirError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    for p in skipped:
-        print(f"warning: skipped {p}: not a run directory (no {runlog.RUN_INFO}) and holds "
-              "none", file=sys.stderr)
+    for p, why in skipped:
+        print(f"warning: skipped {p}: {why}", file=sys.stderr)
+    for warning in data["warnings"]:
+        print(f"warning: {warning.replace('`', '')}", file=sys.stderr)
     n_runs, n_strategies = len(data["runs"]), len(data["strategies"])
     print(f"report: {Path(args.out) / 'report.md'} ({n_runs} run{'s' * (n_runs != 1)}, "
           f"{n_strategies} {'strategy' if n_strategies == 1 else 'strategies'} with episodes)")

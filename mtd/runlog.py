@@ -600,4 +600,6 @@ def read_summary(run_dir: str | os.PathLike) -> dict | None:
         value = summary[key]
         if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
             raise RunDirError(f"{path}'s {key} is {value!r}, not {what}")
+        if key == "env_steps" and value < 0:
+            raise RunDirError(f"{path}'s env_steps is {value}, not a count (>= 0)")
     return summary

@@ -465,12 +465,14 @@ def _report(runs: Sequence[RunSpec], logdir: Path, steps: int, log) -> None:
         log("sweep: no run directories yet; no report")
         return
     try:
-        report.write_report(dirs, logdir / "report", steps=steps,
-                            failed={r.path: r.result.partition("failed: ")[2] for r in runs
-                                    if r.result.startswith("failed")})
+        data = report.write_report(dirs, logdir / "report", steps=steps,
+                                   failed={r.path: r.result.partition("failed: ")[2]
+                                           for r in runs if r.result.startswith("failed")})
     except (runlog.RunDirError, ValueError, OSError) as exc:  # the runs' results stand
         log(f"sweep: report failed: {exc}")
         return
+    for warning in data["warnings"]:  # (a run failed early, counted as a seed, say)
+        log(f"sweep: report warning: {warning.replace('`', '')}")
     log(f"sweep: report in {logdir / 'report' / 'report.md'}")
 
 

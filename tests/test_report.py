@@ -445,3 +445,69 @@ def test_score_of_the_mean_assigned_rates(tmp_path):
     mean_assigned = np.mean([r.result["assigned_rates"] for r in runs], 0)
     assert a["score_of_mean_assigned_rates"] == pytest.approx(metrics.crafter_score(mean_assigned))
     assert a["score_of_mean_assigned_rates"] != pytest.approx(a["score_of_mean_overall_rates"])
+
+
+def test_strategies_of_other_budgets_or_configs_and_partial_runs_are_named(tmp_path, capsys):
+    """The scores table ranks strategies: a 200k-step nr beside a 1M-step cpa of another
+    train_every, and a run stopped at a fraction of its budget counted as a full seed, passed
+    without a word (a review, twenty-fourth session). report.md, report.json and stderr say
+    so now; alike strategies of finished runs get no warning."""
+    write_synthetic_run(tmp_path / "nr0", "nr", 0, 5, steps=200_000)
+    for seed in (0, 1):
+        write_synthetic_run(tmp_path / f"cpa{seed}", "cpa", seed, 5, steps=1_000_000,
+                            config={"run": {"train_every": 10}}, finished=seed == 0)
+    paths = [str(tmp_path / n) for n in ("nr0", "cpa0", "cpa1")]
+    assert report.main(paths + ["--out", str(tmp_path / "out"), "--curves", "none"]) == 0
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert ("the strategies were run with different configs (run.train_every differ between "
+            "strategies)") in md
+    assert ("the strategies are scored over different budgets (nr 200,000, cpa 1,000,000 env "
+            "steps)") in md
+    assert re.search(r"runs `cpa1` \(0 % of 1,000,000\) have not covered the budget", md)
+    warnings = json.loads((tmp_path / "out" / "report.json").read_text())["warnings"]
+    assert len(warnings) == 3
+    assert capsys.readouterr().err.count("warning: ") == 3
+    # the same strategies over one config and budget, all finished: nothing to say
+    for name, strategy in (("a", "nr"), ("b", "cpa")):
+        write_synthetic_run(tmp_path / name, strategy, 0, 5, steps=200_000)
+    data = report.write_report([tmp_path / "a", tmp_path / "b"], tmp_path / "out2",
+                               curves="none")
+    assert data["warnings"] == []
+    # cut at --steps below every budget, the budgets are one
+    data = report.write_report(paths[:2], tmp_path / "out3", curves="none", steps=100_000)
+    assert not any("budgets" in w for w in data["warnings"]), data["warnings"]
+
+
+def test_a_folder_of_runs_beside_runs_is_named_not_dropped(tmp_path):
+    """`mtd.report runs` with runs/cpa-0 and runs/sweep/nr-seed{0,1}: the sweep's runs were
+    left out without a word."""
+    write_synthetic_run(tmp_path / "runs" / "cpa-0", "cpa", 0, 5)
+    for seed in (0, 1):
+        write_synthetic_run(tmp_path / "runs" / "sweep" / f"nr-seed{seed}", "nr", seed, 5)
+    (tmp_path / "runs" / "logs").mkdir()  # no runs in it: nothing to say
+    proc = run_cli(tmp_path / "runs", "--out", tmp_path / "out", "--curves", "none")
+    assert proc.returncode == 0, proc.stderr
+    assert "(1 run, 1 strategy with episodes)" in proc.stdout
+    assert proc.stderr.count("warning: ") == 1, proc.stderr
+    assert (f"warning: skipped {tmp_path / 'runs' / 'sweep'}: holds run directories one "
+            "level down") in proc.stderr
+    proc = run_cli(tmp_path / "runs", tmp_path / "runs" / "sweep", "--out", tmp_path / "out2",
+                   "--curves", "none")
+    assert "(3 runs, 2 strategies with episodes)" in proc.stdout, proc.stderr
+
+
+def test_run_labels_are_unique_and_a_run_given_as_dot_has_its_name(tmp_path, monkeypatch):
+    """a/cpa-seed0, b/cpa-seed0 and c/cpa-seed0-2 got labels cpa-seed0, cpa-seed0-2 and
+    cpa-seed0-2: one curve overwrote the other. A run given as "." was labelled ""."""
+    dirs = [tmp_path / d for d in ("a/cpa-seed0", "b/cpa-seed0", "c/cpa-seed0-2")]
+    for d in dirs:
+        write_synthetic_run(d, "cpa", 0, 5)
+    data = report.write_report(dirs, tmp_path / "out")
+    labels = [r["label"] for r in data["runs"]]
+    assert len(set(labels)) == 3 and "cpa-seed0-2" in labels, labels
+    assert len(data["plots"]["curves"]) == 3
+    assert len(list((tmp_path / "out").glob("curve-*.png"))) == 3
+    monkeypatch.chdir(dirs[0])
+    data = report.write_report(["."], tmp_path / "out2")
+    assert data["runs"][0]["label"] == "cpa-seed0"
+    assert (tmp_path / "out2" / "curve-cpa-seed0.png").is_file()

@@ -545,7 +545,7 @@ def test_a_line_naming_an_unknown_task_is_named_by_file_and_line(tmp_path):
 
 @pytest.mark.parametrize("key,value", [("env_steps", "12"), ("finished", "yes"),
                                        ("overall_score", "high"), ("error", 3),
-                                       ("env_steps", True)])
+                                       ("env_steps", True), ("env_steps", -5)])
 def test_a_summary_value_of_the_wrong_kind_is_named(tmp_path, key, value):
     """A hand-edited summary.json gave a format error or a TypeError deep in the report."""
     import json

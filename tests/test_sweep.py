@@ -497,6 +497,22 @@ def test_a_report_that_cannot_be_written_leaves_the_sweeps_result(tmp_path):
     assert len(lines) == 1 and lines[0].startswith("sweep: report failed: "), lines
 
 
+def test_the_sweeps_report_warnings_are_logged(tmp_path):
+    """A run that failed early counts as a seed in the sweep's report: report.md said so
+    and the sweep's own output did not."""
+    from test_runlog import write_synthetic_run
+
+    specs = [sweep.RunSpec("nr", seed, tmp_path / f"nr-seed{seed}") for seed in (0, 1)]
+    for spec in specs:
+        write_synthetic_run(spec.path, "nr", spec.seed, 3, steps=100_000,
+                            finished=spec.seed == 0)
+    lines = []
+    sweep._report(specs, tmp_path, 100_000, lines.append)
+    assert lines[0].startswith("sweep: report warning: runs nr-seed1 (0 % of 100,000) have "
+                               "not covered the budget"), lines
+    assert len(lines) == 2 and lines[1].startswith("sweep: report in ")
+
+
 @pytest.mark.parametrize("key,value,match", [
     ("seed", "x", "run.json's seed is 'x', not an integer"),
     ("steps", None, "run.json's steps is None, not an integer"),

@@ -376,6 +376,38 @@ def test_rare_candidates_fall_back_to_exact_enumeration():
     assert_chi2(np.bincount(starts, minlength=3), np.full(3, len(starts) / 3))
 
 
+def test_rare_candidates_after_inserts_enumerate_only_the_new_episodes(monkeypatch):
+    """With an insert between two batches, as in training, every fallback enumerated the
+    whole shard again (30 ms a batch at 100k steps for a custom FaNc, 0.5 ms for nr): the
+    enumeration is kept per episode now, evicted episodes leave it, and a strategy whose
+    candidates are rare goes to it at once. The windows stay those with candidates."""
+    from mtd.replay import shard as shard_module
+
+    enumerated = []
+    real = shard_module.pairs_with_candidates
+    monkeypatch.setattr(shard_module, "pairs_with_candidates",
+                        lambda table, length, lens, *rest: enumerated.append(len(lens))
+                        or real(table, length, lens, *rest))
+    shard = ReplayShard(4_000, seed=3)
+    for _ in range(6):  # fc: starts 0 and 1 of 400 have a candidate (task 1 completes at 2)
+        shard.add(fixed_episode([0] * 400, [(2, 1)], k=2))
+    shard.sample(16, 1, "fc")
+    assert enumerated == [1] * 6 and shard.stats()["fallbacks"] == 1
+    starts = []
+    for i in range(12):  # 12 more episodes: the capacity of 4,000 steps evicts the oldest
+        shard.add(fixed_episode([0] * 400, [(2, 1)], k=2))
+        enumerated.clear()
+        starts += shard.sample(16, 1, "fc")["start"].tolist()
+        assert enumerated == [1]  # the new episode alone
+    assert shard.stats()["fallbacks"] == 13
+    assert len(shard._candidate_starts[1]) == shard.num_episodes == 10
+    assert set(starts) <= {0, 1}
+    assert_chi2(np.bincount(starts, minlength=2), np.full(2, len(starts) / 2))
+    enumerated.clear()
+    shard.sample(16, 1, "nr")  # common candidates: rejection draws, no enumeration
+    assert enumerated == []
+
+
 def test_no_candidate_anywhere_is_a_clear_error():
     shard = ReplayShard(1_000)
     shard.add(fixed_episode([0, 0, 1, 1, 1], [(2, 0)], k=2))  # every task assigned

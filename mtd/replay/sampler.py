@@ -105,7 +105,7 @@ def pairs_with_candidates(table: np.ndarray, length: int, lens: np.ndarray, a: n
 def draw(rng: np.random.Generator, table: np.ndarray, batch: int, counts: np.ndarray,
          cum: np.ndarray, a: np.ndarray, c: np.ndarray,
          exact: Callable[[], tuple[np.ndarray, np.ndarray]],
-         lens: np.ndarray | None = None) -> Draw:
+         lens: np.ndarray | None = None, max_rounds: int | None = None) -> Draw:
     """Chooses ``batch`` windows and labels (see the module docstring).
 
     Args:
@@ -114,6 +114,8 @@ def draw(rng: np.random.Generator, table: np.ndarray, batch: int, counts: np.nda
             caller caches it, and raises when there are none); called only after
             :data:`MAX_ROUNDS` rounds.
         lens: (E,) episode lengths for ``prioritize_ends`` windows; None: uniform over pairs.
+        max_rounds: rejection rounds before the enumeration (default :data:`MAX_ROUNDS`; 0
+            where the caller knows candidates are rare: the same distribution either way).
     """
     epi = np.empty(batch, np.int64)
     start = np.empty(batch, np.int64)
@@ -121,7 +123,7 @@ def draw(rng: np.random.Generator, table: np.ndarray, batch: int, counts: np.nda
     code = np.empty(batch, np.int64)
     pending = np.arange(batch)
     redraws = 0
-    for round_ in range(MAX_ROUNDS):
+    for round_ in range(MAX_ROUNDS if max_rounds is None else max_rounds):
         m = pending.size * (2 if round_ == 0 else OVERDRAW)
         if lens is None:
             u = rng.integers(cum[-1], size=m)

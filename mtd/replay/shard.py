@@ -94,6 +94,11 @@ def _check_count(name: str, value, optional: bool = False) -> None:
                          f"got {value!r}")
 
 
+SPARSE = 0.05
+"""Below this share of window starts with a candidate (as the last exact enumeration for a
+strategy and L found), :meth:`ReplayShard.sample` draws from the enumeration at once."""
+
+
 class ReplayShard:
     """Finished episodes of one K, sampled as relabeled windows.
 
@@ -145,6 +150,10 @@ class ReplayShard:
         self._keys: dict[int, int] = {}  # episode_key -> id of the stored episodes that have one
         self._generation = 0  # bumped on every insert / eviction
         self._exact_cache: tuple | None = None
+        # (strategy, L) -> {episode id: its window starts with a candidate}: the exact
+        # fallback's enumeration, kept per episode so that an insert costs only its episode
+        self._candidate_starts: tuple = (None, {})
+        self._sparse = False  # the last enumeration found candidates at < SPARSE of starts
         self._starts_cache: tuple = (None, None)  # (generation, L, starts per episode, cumsum)
         self.reset_stats()
         self._lifetime = {"inserted": 0, "evicted": 0, "skipped_files": 0}
@@ -384,8 +393,10 @@ class ReplayShard:
         def exact():
             key = (self._generation, variations, length)
             if self._exact_cache is None or self._exact_cache[0] != key:
-                pairs = pairs_with_candidates(table, length, lens, a_all, c_all)
+                pairs = self._pairs_with_candidates(table, (variations, length), lens,
+                                                    a_all, c_all)
                 self._exact_cache = (key,) + pairs
+                self._sparse = pairs[0].size < SPARSE * cum[-1]
             if not self._exact_cache[1].size:
                 spec = "+".join(v for v in VARIATIONS if v in variations)
                 raise NoCandidateError(
@@ -394,11 +405,35 @@ class ReplayShard:
                     f"({self.num_steps} steps) in this shard")
             return self._exact_cache[1:]
 
+        # candidates at under SPARSE of the starts, as the last enumeration for this
+        # strategy and L found: straight to it (the rejection rounds would mostly fail)
+        rare = self._candidate_starts[0] == (variations, length) and self._sparse
         got = draw(rng, table, batch_size, counts, cum, a_all, c_all, exact,
-                   lens if prioritize_ends else None)
+                   lens if prioritize_ends else None, max_rounds=0 if rare else None)
         self._redraws += got.redraws
         self._fallbacks += int(got.fallback)
         return self._gather(got.episode, got.start, got.label, got.code, length)
+
+    def _pairs_with_candidates(self, table, key, lens, a, c) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`pairs_with_candidates` of the live episodes, each episode's starts computed
+        once for ``key`` (strategy, L) and kept while it stays. Redone for the whole shard
+        after every insert, as in training between two batches, a strategy with rare
+        candidates (a custom ``FaNc``, say) took 30 ms a batch at 100k steps against 0.5 ms
+        for ``nr`` (a review, twenty-fourth session)."""
+        if self._candidate_starts[0] != key:
+            self._candidate_starts = (key, {})
+        per = self._candidate_starts[1]
+        live = [ep.id for ep in self._eps[self._lo:]]
+        for gone in per.keys() - set(live):
+            del per[gone]
+        eps, starts = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+        for i, eid in enumerate(live):
+            if eid not in per:
+                per[eid] = pairs_with_candidates(table, key[1], lens[i:i + 1], a[i:i + 1],
+                                                 c[i:i + 1])[1]
+            eps.append(np.full(per[eid].size, i, np.int64))
+            starts.append(per[eid])
+        return np.concatenate(eps), np.concatenate(starts)
 
     def _gather(self, epi, start, label, code, length) -> dict:
         batch = len(epi)

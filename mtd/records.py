@@ -25,7 +25,7 @@ a random id the sender gives the episode so that a replay shard stores a retried
 The codec is msgpack with NumPy arrays as an ext type (dtype, shape, raw bytes) and a CRC32 of
 the body, so truncated or corrupt bytes are refused. There is no pickle anywhere. The two
 sides read and write the same things: :func:`encode` refuses what :func:`decode` would not
-read back as it was (non-string map keys, ext values, structured or masked arrays), and
+read back as it was (non-string map keys, ext values, void, structured or masked arrays), and
 :func:`decode` refuses what msgpack reads but our encoder never writes (msgpack timestamps,
 bytes map keys, void arrays) as corrupt bytes.
 """
@@ -267,6 +267,8 @@ def _default(obj):
             raise TypeError("object arrays cannot be encoded")
         if arr.dtype.names is not None:  # dtype.str drops the field names: |V12 comes back
             raise TypeError(f"structured arrays cannot be encoded (fields {arr.dtype.names})")
+        if arr.dtype.kind == "V":  # opaque bytes: decode refuses them as corrupt
+            raise TypeError(f"void arrays ({arr.dtype.str}) cannot be encoded")
         meta = msgpack.packb([arr.dtype.str, list(arr.shape)])
         return msgpack.ExtType(_EXT_ARRAY, meta + arr.tobytes())
     if isinstance(obj, np.generic):

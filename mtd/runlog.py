@@ -392,16 +392,17 @@ class EpisodeTracker:
 
 # -- run.json and summary.json -----------------------------------------------------------------
 
-def tb_writer(path: str | os.PathLike, continues_from: int | None = None):
-    """A TensorBoard ``SummaryWriter`` on ``path``. ``continues_from``: the step a restarted
-    process goes on from (a restored learner's checkpoint, a resume's env steps); what the
-    process before it logged after that step is purged from TensorBoard's view (its marker,
-    a session start at ``continues_from + 1``), instead of both histories being drawn over
-    the same steps."""
+def tb_writer(path: str | os.PathLike, continues_from: int):
+    """A TensorBoard ``SummaryWriter`` on ``path`` for a process that logs from step
+    ``continues_from`` on (0 for a fresh run; a restored learner's checkpoint, a resume's env
+    steps): what a process before it logged after that step is purged from TensorBoard's view
+    (its marker, a session start at ``continues_from + 1``), instead of both histories being
+    drawn over the same steps. Every writer marks, a fresh one too: TensorBoard's Python
+    loader (``--load_fast=false``) ignores the first marker of a folder, and a learner that
+    died before its first checkpoint restarts from 0."""
     from torch.utils.tensorboard import SummaryWriter
 
-    purge = None if continues_from is None else int(continues_from) + 1
-    return SummaryWriter(str(path), purge_step=purge)
+    return SummaryWriter(str(path), purge_step=int(continues_from) + 1)
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:

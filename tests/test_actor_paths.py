@@ -198,11 +198,15 @@ def test_an_env_actor_takes_new_weights_only_once_they_are_on_its_node(fake_ray,
     assert actor.policy.version == 5
 
 
-def test_a_restored_learner_purges_what_its_predecessor_logged_after_the_checkpoint(tmp_path):
-    """A learner restarted from its checkpoint at update 4 logs 5, 6, ... again; the dead one
-    had logged up to 8, and TensorBoard drew both histories over 5-8 (zig-zag curves). The
-    restored learner's writer purges steps above its checkpoint."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+@pytest.mark.parametrize("first_checkpoint", [4, 0])
+def test_a_restarted_learner_purges_what_its_predecessor_logged_after_the_checkpoint(
+        tmp_path, first_checkpoint):
+    """A learner restarted from its checkpoint at update 4 (or from none, 0) logs 6, 8, ...
+    again; the dead one had logged up to 8, and TensorBoard drew both histories over the same
+    steps (zig-zag curves). Both of TensorBoard's loaders must show one history: the Python
+    one (``--load_fast=false``) ignores a folder's first purge marker, so every writer marks."""
+    from tensorboard.backend.event_processing import event_accumulator, plugin_event_accumulator
+    from tensorboard.util import tensor_util
 
     def log(restored, updates0, steps):
         learner = actors.Learner.__new__(actors.Learner)
@@ -212,9 +216,16 @@ def test_a_restored_learner_purges_what_its_predecessor_logged_after_the_checkpo
             learner.writer.add_scalar("train/loss", float(10 * restored + step), step)
         learner.writer.close()
 
-    log(False, 0, range(2, 9, 2))  # logged at 2, 4, 6, 8; checkpointed at 4; killed
-    log(True, 4, range(6, 11, 2))  # restored at 4: logs 6, 8, 10
-    acc = EventAccumulator(str(tmp_path / "tb" / "learner"))
-    acc.Reload()
-    seen = [(e.step, e.value) for e in acc.Scalars("train/loss")]
-    assert seen == [(2, 2.0), (4, 4.0), (6, 16.0), (8, 18.0), (10, 20.0)]
+    log(False, 0, range(2, 9, 2))  # logged at 2, 4, 6, 8; killed
+    log(first_checkpoint > 0, first_checkpoint, range(first_checkpoint + 2, 11, 2))
+    kept = [(s, float(s)) for s in range(2, first_checkpoint + 1, 2)]
+    want = kept + [(s, 10.0 * (first_checkpoint > 0) + s)
+                   for s in range(first_checkpoint + 2, 11, 2)]
+    path = str(tmp_path / "tb" / "learner")
+    old = event_accumulator.EventAccumulator(path)
+    old.Reload()
+    assert [(e.step, e.value) for e in old.Scalars("train/loss")] == want
+    new = plugin_event_accumulator.EventAccumulator(path)
+    new.Reload()
+    assert [(t.step, float(tensor_util.make_ndarray(t.tensor_proto)))
+            for t in new.Tensors("train/loss")] == want

@@ -139,6 +139,7 @@ def test_codec_refuses_object_arrays():
     # mask were lost, and decode refused its own encoding of an ExtType
     ({"a": np.zeros(2, [("x", "<i4"), ("y", "<f8")])}, r"structured arrays .*\('x', 'y'\)"),
     ({"a": np.ma.masked_array([1, 2], mask=[0, 1])}, "masked arrays cannot be encoded"),
+    ({"a": np.zeros(3, "V4")}, r"void arrays \(\|V4\) cannot be encoded"),
     ({"a": [msgpack.ExtType(5, b"x")]}, r"record\['a'\]\[0\]: a msgpack ExtType \(code 5\)"),
 ])
 def test_codec_refuses_what_decode_would_not_read(bad, match):

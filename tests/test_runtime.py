@@ -404,10 +404,10 @@ def _resume_after_sigterm(tmp_path, ray_tmp):
     assert final["learner_restored"] is True
     assert final["episodes"] > first["episodes"]
     assert final["replay_episodes"] >= min(episodes_on_disk, 1)
-    # TensorBoard: the resume and its restored learner each wrote the purge marker of the
-    # step they went on from (a kill after the last state.json hides what came after it)
-    assert _purge_steps(run_dir / "tb") == [first["env_steps"] + 1]
-    assert _purge_steps(run_dir / "tb" / "learner") == [ckpt_updates + 1]
+    # TensorBoard: each segment's driver and learner wrote the purge marker of the step they
+    # went on from (a kill after the last state.json hides what came after it)
+    assert _purge_steps(run_dir / "tb") == [1, first["env_steps"] + 1]
+    assert _purge_steps(run_dir / "tb" / "learner") == [1, ckpt_updates + 1]
 
 
 def _purge_steps(tb_dir):

@@ -423,11 +423,12 @@ class Learner:
     @property
     def writer(self):
         if self._writer is None:
-            # a restored learner goes on from its checkpoint: the steps its predecessor logged
-            # after it (training thrown away) are purged from TensorBoard's view, which
-            # otherwise drew both histories over the same updates (the curves zig-zagged)
+            # a restarted learner goes on from its checkpoint (or from 0 without one): the
+            # steps its predecessor logged after that (training thrown away) are purged from
+            # TensorBoard's view, which otherwise drew both histories over the same updates
+            # (the curves zig-zagged); every writer marks, see runlog.tb_writer
             self._writer = runlog.tb_writer(self.run_dir / runlog.TB_DIR / "learner",
-                                            self._updates0 if self.restored else None)
+                                            self._updates0)
         return self._writer
 
     def _request(self) -> list:

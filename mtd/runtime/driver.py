@@ -348,8 +348,7 @@ def _run_training(cfg, config_name, strategy, steps, seed, run_dir, spec, resume
         lag = [0.0, 0]  # sum, count
         # a resume goes on from state.json's env steps: anything the last segment logged past
         # them (a kill between the scalars and state.json) is purged from TensorBoard's view
-        writer = runlog.tb_writer(run_dir / runlog.TB_DIR,
-                                  state["env_steps"] if resume else None)
+        writer = runlog.tb_writer(run_dir / runlog.TB_DIR, state["env_steps"])
         bar = _Progress(steps, state["env_steps"], progress)
         stopped_by_signal = False
         status = ray.get(run.coordinator.status.remote())

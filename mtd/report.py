@@ -51,6 +51,8 @@ class RunData:
     result: dict | None  # metrics.scores over train (None without episodes)
     eval_result: dict | None
     covered: int  # env step of the last counted training episode
+    progress: int = 0  # env steps the run took: summary.json's, else state.json's, else the
+    #                    last training episode's (any, counted or not)
     label: str = ""
     failure: str = ""  # why the run failed, when its launcher (mtd.sweep) knows
 
@@ -97,8 +99,8 @@ def load_run(path: str | Path, steps: int | None = None) -> RunData:
     budget = int(info.get("steps") or 0)
     if budget > 0:
         steps = budget if steps is None else min(steps, budget)
-    train = runlog.filter_stats(runlog.read_stats(path / runlog.STATS, names), steps,
-                                mode="train")  # (an unknown task: named with file and line)
+    lines = runlog.read_stats(path / runlog.STATS, names)  # (unknown task: file and line)
+    train = runlog.filter_stats(lines, steps, mode="train")
     evals = runlog.filter_stats(runlog.read_stats(path / runlog.EVAL_STATS, names), steps,
                                 mode=None)
 
@@ -106,8 +108,17 @@ def load_run(path: str | Path, steps: int | None = None) -> RunData:
         return metrics.scores(runlog.summaries_from_stats(lines, names)) if lines else None
 
     covered = max((int(line.get("env_step", 0)) for line in train), default=0)
-    return RunData(path, info, runlog.read_summary(path), train, evals, score(train),
-                   score(evals), covered)
+    summary = runlog.read_summary(path)
+    progress = max((int(line.get("env_step", 0)) for line in
+                    runlog.filter_stats(lines, None, mode="train")), default=0)
+    if summary is not None and "env_steps" in summary:
+        progress = int(summary["env_steps"])
+    else:
+        state = runlog._read_json(path / runlog.STATE)
+        if isinstance(state, dict) and isinstance(state.get("env_steps"), int):
+            progress = max(progress, state["env_steps"])
+    return RunData(path, info, summary, train, evals, score(train), score(evals), covered,
+                   progress)
 
 
 def expand_paths(paths: Sequence[str | Path], skipped: list | None = None) -> list[Path]:
@@ -136,9 +147,14 @@ def expand_paths(paths: Sequence[str | Path], skipped: list | None = None) -> li
         if children:  # a folder of runs beside runs (runs/sweep/ in runs/): named, not taken
             nested.extend(c for c in subs if c.is_dir() and not runlog.is_run_dir(c)
                           and any(runlog.is_run_dir(g) for g in c.iterdir()))
+    given = {p.resolve() for p in map(Path, paths)}
+    nested = [c for c in nested if c.resolve() not in given]  # passed too: read, not skipped
     if strays and (not out or skipped is None):
+        deeper = [c for c in (sorted(strays[0].iterdir()) if strays[0].is_dir() else [])
+                  if c.is_dir() and any(runlog.is_run_dir(g) for g in c.iterdir())]
+        hint = f" (its sub-folder {deeper[0]} does: pass that)" if deeper else ""
         raise runlog.RunDirError(f"{strays[0]} is not a run directory (no {runlog.RUN_INFO}) "
-                                 "and holds none")
+                                 f"and holds none{hint}")
     if skipped is not None:
         skipped.extend((p, f"not a run directory (no {runlog.RUN_INFO}) and holds none")
                        for p in strays)
@@ -239,8 +255,8 @@ def _runs_section(runs: Sequence[RunData], steps: int | None) -> list[str]:
         run_steps = r.summary.get("env_steps") if r.summary else None
         note = ""
         want = _scored_budget(r, steps)
-        if r.covered < want and r.status != "finished":
-            note = f" ({100.0 * r.covered / max(want, 1):.0f} % of {want:,})"
+        if _short(r, steps):
+            note = f" ({100.0 * r.progress / max(want, 1):.0f} % of {want:,})"
         status = r.status
         if status == "running":
             age = r.last_write_age_s
@@ -306,14 +322,18 @@ def comparability_warnings(runs: Sequence[RunData], steps: int | None) -> list[s
         each = ", ".join(f"{s} {next(iter(b)):,}" for s, b in budgets.items())
         out.append(f"the strategies are scored over different budgets ({each} env steps): "
                    "the tables rank unlike runs; pass `--steps` at the smallest.")
+    unrecorded = _unrecorded_keys([c for cs in configs.values() for c in cs])
+    if unrecorded:
+        out.append(f"some runs' run.json does not record {_some(unrecorded)} (runs of older "
+                   "code, whose default may have differed): the configs cannot be compared "
+                   "there.")
     repeated = [s for s, n in seeds.items() if len(n) > len(set(n))]
     if repeated:
         out.append(f"strategies {', '.join(repeated)} hold several runs of one seed; they count "
                    "as separate seeds in the means and deviations.")
-    partial = [f"`{r.label}` ({100.0 * r.covered / max(_scored_budget(r, steps), 1):.0f} % of "
-               f"{_scored_budget(r, steps):,})" for r in runs
-               if r.result is not None and r.status != "finished"
-               and r.covered < _scored_budget(r, steps)]
+    partial = [f"`{r.label}` ({100.0 * r.progress / max(_scored_budget(r, steps), 1):.0f} % "
+               f"of {_scored_budget(r, steps):,})" for r in runs
+               if r.result is not None and _short(r, steps)]
     if partial:
         out.append(f"runs {', '.join(partial)} have not covered the budget they are scored "
                    "over (stopped, failed or still running), yet count as full seeds in the "
@@ -324,6 +344,13 @@ def comparability_warnings(runs: Sequence[RunData], steps: int | None) -> list[s
 
 def _some(keys: Sequence[str]) -> str:
     return ", ".join(keys[:4]) + (", ..." if len(keys) > 4 else "")
+
+
+def _short(r: RunData, steps: int | None) -> bool:
+    """Whether the run has not (yet) taken the env steps it is scored over: a run stopped at
+    3,000 steps and reported at ``--steps 1500`` is not, though its last counted episode
+    ended before step 1,500."""
+    return r.status != "finished" and r.progress < _scored_budget(r, steps)
 
 
 def _scored_budget(r: RunData, steps: int | None) -> int:
@@ -347,11 +374,22 @@ EXECUTION_KEYS = frozenset({"run.device", "run.learner_threads", "run.learner_cp
 
 
 def _differing_keys(configs: Sequence[dict]) -> list[str]:
-    """The keys whose values are not the same in all of ``configs``, sorted (leaving out
-    :data:`EXECUTION_KEYS`)."""
+    """The keys whose values are not the same in all of ``configs`` that record them, sorted
+    (leaving out :data:`EXECUTION_KEYS`). A key some configs lack (runs of older code) is
+    :func:`_unrecorded_keys`', not a difference."""
     keys = (set().union(*configs) if configs else set()) - EXECUTION_KEYS
-    return sorted(k for k in keys if len({json.dumps(c.get(k), sort_keys=True)
-                                          for c in configs}) > 1)
+    return sorted(k for k in keys if len({json.dumps(c[k], sort_keys=True)
+                                          for c in configs if k in c}) > 1)
+
+
+def _unrecorded_keys(configs: Sequence[dict]) -> list[str]:
+    """The keys some of ``configs`` record and others do not (their runs' code predates the
+    key, whose default may have been another: ``replay.prioritize_ends`` was off before the
+    thirteenth session), sorted, leaving out :data:`EXECUTION_KEYS`; configs that record
+    nothing (no ``config`` in ``run.json``) do not count."""
+    configs = [c for c in configs if c]
+    keys = (set().union(*configs) if configs else set()) - EXECUTION_KEYS
+    return sorted(k for k in keys if not all(k in c for c in configs))
 
 
 def _scores_section(agg: dict, title: str, what: str) -> list[str]:

@@ -56,6 +56,7 @@ __all__ = [
 
 RUN_INFO = "run.json"
 SUMMARY = "summary.json"
+STATE = "state.json"  # the driver's live counters (env steps, updates), every poll
 STATS = "stats.jsonl"
 EVAL_STATS = "eval.jsonl"
 TB_DIR = "tb"

@@ -478,6 +478,39 @@ def test_strategies_of_other_budgets_or_configs_and_partial_runs_are_named(tmp_p
     assert not any("budgets" in w for w in data["warnings"]), data["warnings"]
 
 
+def test_a_run_past_the_steps_it_is_scored_at_is_not_partial(tmp_path):
+    """A stage report at --steps 1500 of runs stopped (or still running) at ~3,000 steps
+    called them partial (97 % of 1,500): their last counted episode ends before 1,500. What
+    counts is the steps the run took (summary.json, state.json, its last episode)."""
+    write_synthetic_run(tmp_path / "a", "nr", 0, 20, steps=1_000_000, finished=False)
+    write_synthetic_run(tmp_path / "b", "nr", 1, 20, steps=1_000_000, finished=None)
+    runlog.atomic_write_json(tmp_path / "b" / runlog.STATE, {"env_steps": 3100, "updates": 5})
+    data = report.write_report([tmp_path / "a", tmp_path / "b"], tmp_path / "out",
+                               curves="none", steps=1500)
+    assert data["warnings"] == []
+    assert "% of" not in (tmp_path / "out" / "report.md").read_text()
+    runlog.atomic_write_json(tmp_path / "b" / runlog.STATE, {"env_steps": 1200, "updates": 5})
+    (tmp_path / "b" / runlog.STATS).write_text(  # its episodes so far end by step 1,200
+        "".join(line for line in (tmp_path / "b" / runlog.STATS).read_text().splitlines(True)
+                if json.loads(line)["env_step"] <= 1200))
+    data = report.write_report([tmp_path / "a", tmp_path / "b"], tmp_path / "out2",
+                               curves="none", steps=1500)
+    assert len(data["warnings"]) == 1 and "`b` (80 % of 1,500)" in data["warnings"][0]
+
+
+def test_keys_older_runs_do_not_record_are_not_called_differences(tmp_path):
+    """A run of older code has no value for a newer key: it was taken for a different
+    config (``None`` against ``False``); it is named as unrecorded instead."""
+    write_synthetic_run(tmp_path / "a", "nr", 0, 5, config={"run": {"train_every": 5}})
+    write_synthetic_run(tmp_path / "b", "cpa", 0, 5,
+                        config={"run": {"train_every": 5, "eval_state_mean": False}})
+    data = report.write_report([tmp_path / "a", tmp_path / "b"], tmp_path / "out",
+                               curves="none")
+    assert data["warnings"] == ["some runs' run.json does not record run.eval_state_mean (runs "
+                                "of older code, whose default may have differed): the configs "
+                                "cannot be compared there."]
+
+
 def test_a_folder_of_runs_beside_runs_is_named_not_dropped(tmp_path):
     """`mtd.report runs` with runs/cpa-0 and runs/sweep/nr-seed{0,1}: the sweep's runs were
     left out without a word."""
@@ -494,6 +527,12 @@ def test_a_folder_of_runs_beside_runs_is_named_not_dropped(tmp_path):
     proc = run_cli(tmp_path / "runs", tmp_path / "runs" / "sweep", "--out", tmp_path / "out2",
                    "--curves", "none")
     assert "(3 runs, 2 strategies with episodes)" in proc.stdout, proc.stderr
+    assert "warning: skipped" not in proc.stderr  # passed too: read, not skipped
+    # a folder holding only a folder of runs: the error points at it
+    write_synthetic_run(tmp_path / "only" / "sweep" / "nr-seed0", "nr", 0, 5)
+    proc = run_cli(tmp_path / "only", "--out", tmp_path / "out3")
+    assert proc.returncode == 2
+    assert f"(its sub-folder {tmp_path / 'only' / 'sweep'} does: pass that)" in proc.stderr
 
 
 def test_run_labels_are_unique_and_a_run_given_as_dot_has_its_name(tmp_path, monkeypatch):

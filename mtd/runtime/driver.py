@@ -35,7 +35,7 @@ from mtd.records import entry_nbytes
 from mtd.runtime.actors import EnvActor, EvalActor, Learner, ShardActor, policy_lags
 from mtd.runtime.coordinator import Coordinator
 
-STATE = "state.json"
+STATE = runlog.STATE
 RESTART = {"max_restarts": -1, "max_task_retries": -1}
 # how long the driver waits for the env actors' tasks once the learner has ended (they have
 # no steps left to take, only their last sends): one that a cluster without the CPUs never

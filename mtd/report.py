@@ -109,8 +109,8 @@ def load_run(path: str | Path, steps: int | None = None) -> RunData:
 
     covered = max((int(line.get("env_step", 0)) for line in train), default=0)
     summary = runlog.read_summary(path)
-    progress = max((int(line.get("env_step", 0)) for line in
-                    runlog.filter_stats(lines, None, mode="train")), default=0)
+    progress = max((int(line.get("env_step", 0)) for line in lines
+                    if line.get("mode", "train") == "train"), default=0)
     if summary is not None and "env_steps" in summary:
         progress = int(summary["env_steps"])
     else:
@@ -145,13 +145,12 @@ def expand_paths(paths: Sequence[str | Path], skipped: list | None = None) -> li
             strays.append(p)
         out.extend(children)
         if children:  # a folder of runs beside runs (runs/sweep/ in runs/): named, not taken
-            nested.extend(c for c in subs if c.is_dir() and not runlog.is_run_dir(c)
-                          and any(runlog.is_run_dir(g) for g in c.iterdir()))
+            nested.extend(c for c in subs if _holds_runs(c))
     given = {p.resolve() for p in map(Path, paths)}
     nested = [c for c in nested if c.resolve() not in given]  # passed too: read, not skipped
     if strays and (not out or skipped is None):
         deeper = [c for c in (sorted(strays[0].iterdir()) if strays[0].is_dir() else [])
-                  if c.is_dir() and any(runlog.is_run_dir(g) for g in c.iterdir())]
+                  if _holds_runs(c)]
         hint = f" (its sub-folder {deeper[0]} does: pass that)" if deeper else ""
         raise runlog.RunDirError(f"{strays[0]} is not a run directory (no {runlog.RUN_INFO}) "
                                  f"and holds none{hint}")
@@ -167,6 +166,12 @@ def expand_paths(paths: Sequence[str | Path], skipped: list | None = None) -> li
             seen.add(key)
             unique.append(p)
     return unique
+
+
+def _holds_runs(folder: Path) -> bool:
+    """A folder, not a run directory itself, with run directories in it."""
+    return (folder.is_dir() and not runlog.is_run_dir(folder)
+            and any(runlog.is_run_dir(c) for c in folder.iterdir()))
 
 
 def canonical_strategy(spec: str) -> str:
@@ -248,7 +253,8 @@ def _age(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h"
 
 
-def _runs_section(runs: Sequence[RunData], steps: int | None) -> list[str]:
+def _runs_section(runs: Sequence[RunData], steps: int | None,
+                  warnings: Sequence[str]) -> list[str]:
     rows = []
     for r in runs:
         budget = int(r.info.get("steps", 0))
@@ -281,8 +287,7 @@ def _runs_section(runs: Sequence[RunData], steps: int | None) -> list[str]:
     if empty:
         out += ["", f"Runs without training episodes yet (left out of the tables): "
                     f"{', '.join(empty)}."]
-    out += [line for warning in comparability_warnings(runs, steps)
-            for line in ("", f"**Warning**: {warning}")]
+    out += [line for warning in warnings for line in ("", f"**Warning**: {warning}")]
     return out
 
 
@@ -422,12 +427,12 @@ def _per_task_section(agg: dict, task_names: Sequence[str], key: str, title: str
 
 
 def build_markdown(runs: Sequence[RunData], agg: dict, eval_agg: dict, task_names,
-                   steps: int | None, plots: dict) -> str:
+                   steps: int | None, plots: dict, warnings: Sequence[str] = ()) -> str:
     out = ["# MT-Dreamer strategy report", "",
            f"{len(runs)} run(s), {len({r.strategy for r in runs})} strategies; scores from "
            "training episodes" + (f" that ended by env step {steps:,}" if steps else "") +
            ", through `mtd.metrics`.", ""]
-    out += _runs_section(runs, steps) + [""]
+    out += _runs_section(runs, steps, warnings) + [""]
     if agg:
         out += _scores_section(agg, "## Overall and Assigned scores (Figure 4, Table 2)",
                                "training episodes") + [""]
@@ -645,8 +650,9 @@ def write_report(paths: Sequence[str | Path], out: str | Path, steps: int | None
         drawn = plot_curve(r, out / png, window)
         plots["curves"][r.label] = png
         plots.setdefault("curve_tasks", {})[r.label] = drawn
+    warnings = comparability_warnings(runs, steps)
     atomic_write_bytes(out / "report.md", build_markdown(runs, agg, eval_agg, task_names, steps,
-                                                         plots).encode())
+                                                         plots, warnings).encode())
     data = {
         "steps": steps, "task_names": task_names, "std": "sample (ddof=1) over seeds",
         "rates": "percent",
@@ -660,7 +666,7 @@ def write_report(paths: Sequence[str | Path], out: str | Path, steps: int | None
                   "assigned_score": r.result["assigned_score"] if r.result else None}
                  for r in runs],
         "strategies": agg, "eval": eval_agg, "plots": plots,
-        "warnings": comparability_warnings(runs, steps),
+        "warnings": warnings,
     }
     runlog.atomic_write_json(out / "report.json", data)
     for name in old_plots - _plot_files(plots):  # an earlier report's, not redrawn: stale

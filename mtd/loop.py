@@ -50,6 +50,12 @@ class Collector:
     (B, H, W, 3), ``task`` (B, K) and ``is_first`` (B,); ``None`` means uniform random actions.
     Finished episodes come back from :meth:`step` as :class:`Finished` items, tagged with
     :attr:`policy_version`; the env is reset at once and its next entry is ``is_first``.
+
+    A policy's latent follows an episode from its ``is_first`` on: an env whose episode began
+    before the policy took over (random prefill, an env actor's first weights) goes on at
+    random until that episode ends, since the policy would start its latent from zeros in mid
+    episode (design section 7: the state resets at ``is_first``; until the twenty-fourth
+    session it did so there too, once per run for each env).
     """
 
     def __init__(self, envs: list, seed: int = 0):
@@ -66,6 +72,7 @@ class Collector:
             builder.reset(obs, info)
             self._obs.append(obs)
         self._first = np.ones(len(envs), bool)
+        self._followed = np.zeros(len(envs), bool)  # the policy saw this episode's is_first
 
     def batch(self) -> dict:
         return {"image": np.stack([o["image"] for o in self._obs]),
@@ -75,12 +82,22 @@ class Collector:
     def step(self, policy: PolicyFn | None = None, greedy: bool = False) -> list[Finished]:
         if policy is None:
             actions = self.rng.integers(0, self.num_actions, len(self.envs))
+            self.state = None  # a latent does not follow random actions
+            self._followed[:] = False
         else:
+            starts = self.state is None
             actions, self.state = policy(self.batch(), self.state, greedy=greedy)
             actions = np.asarray(actions)
             if actions.dtype.kind not in "iu":  # int() cut a policy's 2.9 to 2
                 raise ValueError(f"the policy returned {actions.dtype} actions; actions are "
                                  f"integers in [0, {self.num_actions})")
+            if self.state is None:  # a policy without a latent (scripted): nothing to follow
+                self._followed[:] = True
+            else:  # a latent that starts now (from zeros) follows the episodes starting now
+                self._followed = self._first.copy() if starts else self._followed | self._first
+                if not self._followed.all():  # episodes begun before the policy: at random
+                    actions = np.where(self._followed, actions,
+                                       self.rng.integers(0, self.num_actions, len(self.envs)))
         self._first[:] = False
         finished = []
         for i, (env, builder) in enumerate(zip(self.envs, self._builders)):
@@ -92,6 +109,7 @@ class Collector:
                 obs, reset_info = env.reset()
                 builder.reset(obs, reset_info)
                 self._first[i] = True
+                self._followed[i] = False
             self._obs[i] = obs
         self.steps += len(self.envs)
         return finished
@@ -194,17 +212,32 @@ def evaluate(cfg: Config, policy: PolicyFn | None, episodes: int, seed: int = 12
     """Plays ``episodes`` episodes (``policy=None``: random) and returns :func:`metrics.scores`.
 
     Envs run in batches of up to ``batch``; each env contributes exactly its first episode, so
-    short (e.g. successful) episodes are not over-represented.
+    short (e.g. successful) episodes are not over-represented. ``seed`` fixes the worlds and
+    the policy's sampling: a :class:`~mtd.model.Policy`'s generator, or an ``Agent.policy``'s
+    acting generator, is seeded per batch as the evaluator actor does, and put back after (the
+    same call twice scored differently until the twenty-fourth session, and advanced the
+    agent's acting stream).
     """
     summaries = []
-    while len(summaries) < episodes:
-        n = min(batch, episodes - len(summaries))
-        base = seed + len(summaries)
-        collector = Collector([make_env(cfg.env, seed=base + i) for i in range(n)], seed=base)
-        done = [False] * n
-        while not all(done):
-            for item in collector.step(policy, greedy=greedy):
-                if not done[item.env_index]:
-                    done[item.env_index] = True
-                    summaries.append(metrics.episode_summary(item.record))
+    generator = getattr(policy, "generator", None)
+    if generator is None:  # Agent.policy, a bound method: the agent's acting generator
+        generator = getattr(getattr(policy, "__self__", None), "act_generator", None)
+    saved = generator.get_state() if generator is not None else None
+    try:
+        while len(summaries) < episodes:
+            n = min(batch, episodes - len(summaries))
+            base = seed + len(summaries)
+            collector = Collector([make_env(cfg.env, seed=base + i) for i in range(n)],
+                                  seed=base)
+            if generator is not None:
+                generator.manual_seed(base)
+            done = [False] * n
+            while not all(done):
+                for item in collector.step(policy, greedy=greedy):
+                    if not done[item.env_index]:
+                        done[item.env_index] = True
+                        summaries.append(metrics.episode_summary(item.record))
+    finally:
+        if saved is not None:
+            generator.set_state(saved)
     return metrics.scores(summaries)

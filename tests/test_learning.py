@@ -11,7 +11,7 @@ In this room a task-blind fixed path (up, left, right, right, down, down, left, 
 all four corner objects in 8 of the 10 steps and scores 100 % on that metric, since a task is
 only reassigned once completed. So the test also shows that the policy acts on its task
 input: fed the one-hot of another task (rotated by one), the trained policy must do at least
-30 points worse (measured 2026-12-14 22:53: 84.5 % with the true label, 11.7 % rotated,
+30 points worse (measured 2026-12-15 09:33: 82.4 % with the true label, 11.0 % rotated,
 random 30.0 %; docs/model.md).
 """
 

@@ -227,3 +227,59 @@ def test_the_collector_refuses_a_policys_non_integer_actions_before_any_env_step
     assert collector.steps == 0 and env._steps == 0
     collector.step(lambda obs, state, greedy=False: (np.array([2], np.int32), state))
     assert collector.steps == 1
+
+
+def test_episodes_begun_before_a_stateful_policy_go_on_at_random_until_they_end():
+    """The policy starts its latent from zeros when it takes over (after the random prefill,
+    an env actor's first weights): in mid episode, against design section 7's reset at
+    is_first only. Such an episode now goes on at random; the policy acts from each env's
+    next is_first. A scripted policy without a latent acts at once."""
+    from mtd.loop import Collector
+
+    def stateful(obs, state, greedy=False):
+        calls.append(obs["is_first"].tolist())
+        return np.full(len(obs["is_first"]), 2, np.int64), {"n": len(calls)}
+
+    calls = []
+    collector = Collector([_FakeEnv(4), _FakeEnv(6)], seed=0)
+    for _ in range(2):
+        collector.step(None)  # prefill: both envs 2 steps into their episodes
+    episodes = []
+    for _ in range(10):
+        episodes += [(f.env_index, f.record["action"][1:].tolist())
+                     for f in collector.step(stateful)]
+    assert calls[0] == [False, False] and len(calls) == 10
+    first = {i: a for i, a in episodes[::-1]}  # each env's first finished episode
+    assert first[0][2:] != [2, 2] and first[1][2:] != [2, 2, 2, 2]  # at random after the switch
+    later = [a for i, a in episodes if a is not first[i]]
+    assert later and all(a == [2] * len(a) for a in later)  # begun under the policy
+    assert [i for i, _ in episodes] == [0, 1, 0, 0, 1]
+
+    collector = Collector([_FakeEnv(4)], seed=0)
+    collector.step(None)
+    got = [f.record["action"][1:].tolist() for _ in range(3)
+           for f in collector.step(lambda obs, state, greedy=False: (np.array([2]), None))]
+    assert got == [[got[0][0], 2, 2, 2]]  # no latent: the scripted policy acts at once
+
+
+def test_evaluate_seeds_the_policys_sampling_and_puts_its_generator_back():
+    """evaluate's seed fixed the worlds only: the same call twice scored differently, and it
+    advanced the agent's acting stream. A Policy copy of the weights scores the same."""
+    import torch
+
+    from mtd.loop import env_spec, evaluate
+    from mtd.model import Agent, Policy
+
+    torch.set_num_threads(1)
+    cfg = load_config("tiny")
+    spec = env_spec(cfg)
+    agent = Agent(cfg, spec["num_tasks"], spec["num_actions"], spec["image_shape"], seed=0)
+    before = agent.act_generator.get_state()
+    runs = [evaluate(cfg, agent.policy, 12, seed=5, batch=6) for _ in range(2)]
+    assert torch.equal(agent.act_generator.get_state(), before)
+    copy = Policy(cfg, spec["num_tasks"], spec["num_actions"], spec["image_shape"], seed=9)
+    copy.set_weights(agent.get_weights())
+    runs.append(evaluate(cfg, copy, 12, seed=5, batch=6))
+    for run in runs[1:]:
+        np.testing.assert_array_equal(run["assigned_rates"], runs[0]["assigned_rates"])
+        np.testing.assert_array_equal(run["overall_rates"], runs[0]["overall_rates"])

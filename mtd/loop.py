@@ -54,8 +54,8 @@ class Collector:
     A policy's latent follows an episode from its ``is_first`` on: an env whose episode began
     before the policy took over (random prefill, an env actor's first weights) goes on at
     random until that episode ends, since the policy would start its latent from zeros in mid
-    episode (design section 7: the state resets at ``is_first``; until the twenty-fourth
-    session it did so there too, once per run for each env).
+    episode, where design section 7 resets it at ``is_first`` only (until the twenty-fourth
+    session the policy took over such episodes so, once per run for each env).
     """
 
     def __init__(self, envs: list, seed: int = 0):

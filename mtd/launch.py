@@ -387,19 +387,44 @@ def _unlock(lock, plan: dict) -> None:
             return  # something else was written there meanwhile: leave it
 
 
-def _check_networks(cfg, spec: dict) -> None:
+LEARNER_BYTES_PER_PARAMETER = 16  # float32 weights, gradients and Adam's two moments
+
+
+def _check_networks(cfg, spec: dict, embedded: bool) -> None:
     """Builds the agent's networks on PyTorch's meta device (no memory, no init), so that
     their own checks (the image size against the encoder and decoder kernels) refuse a config
-    here, not in the learner after Ray and the actors have started."""
+    here, not in the learner after Ray and the actors have started. On the embedded Ray the
+    learner runs on this machine: a model whose weights, gradients and Adam moments alone
+    pass its memory is refused too (``model.deter=100000`` with the paper preset: 31 billion
+    parameters, 460 GiB; it was an out-of-memory kill in the learner)."""
     import torch
 
     from mtd.model.agent import build_networks
 
     try:
         with torch.device("meta"):
-            build_networks(cfg, spec["num_tasks"], spec["num_actions"], spec["image_shape"])
+            nets = build_networks(cfg, spec["num_tasks"], spec["num_actions"],
+                                  spec["image_shape"])
     except (ValueError, RuntimeError, OverflowError) as exc:  # RuntimeError: sizes too big
         raise UsageError(f"the config's model: {' '.join(str(exc).split())[:300]}") from None
+    params = sum(p.numel() for net in nets for p in net.parameters())
+    need, have = params * LEARNER_BYTES_PER_PARAMETER, _machine_memory()
+    if embedded and have and need > have:
+        m = cfg.model
+        raise UsageError(
+            f"the config's model has {params:,} parameters: their weights, gradients and Adam "
+            f"moments alone take {need / 2**30:.1f} GiB, more than this machine's "
+            f"{have / 2**30:.1f} GiB (model.deter={m.deter}, model.hidden={m.hidden}, "
+            f"model.mlp_units={m.mlp_units}, model.cnn_depth={m.cnn_depth}); lower them, or "
+            "run on a cluster (--address) with a bigger learner node")
+
+
+def _machine_memory() -> int:
+    """This machine's physical memory in bytes (0 where the OS does not say)."""
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -412,7 +437,7 @@ def main(argv: list[str] | None = None) -> int:
             spec = env_spec(plan["cfg"])  # builds an env: its own checks (size for the room)
         except (ValueError, OverflowError, MemoryError) as exc:
             raise UsageError(f"the config's env: {' '.join(str(exc).split())}") from None
-        _check_networks(plan["cfg"], spec)
+        _check_networks(plan["cfg"], spec, embedded=not plan["address"])
         if plan["resume"]:
             _check_resumed_env(plan, spec)
             plan["checkpoint_updates"] = _check_checkpoint(plan, spec)

@@ -58,6 +58,11 @@ CASES = [
      "the config's model: Storage size calculation overflowed"),
     (["--strategy", "cpa", "--set", "model.deter=1e30"],
      "'model.deter' must be at most 2,147,483,647"),
+    # sizes torch can hold on the meta device but this machine cannot (an out-of-memory kill
+    # in the learner): 31 billion parameters, 460 GiB of weights, gradients and Adam moments
+    (["--strategy", "cpa", "--config", "paper", "--set", "model.deter=100000"],
+     r"the config's model has 30,886,909,069 parameters: their weights, gradients and Adam "
+     r"moments alone take 460.3 GiB, more than this machine's [0-9.]+ GiB \(model.deter=100000"),
 ]
 if not torch.cuda.is_available():  # the embedded Ray of a GPU-less machine cannot host it
     CASES.append((["--strategy", "cpa", "--config", "test", "--set", "run.device=cuda"],
